@@ -152,6 +152,12 @@ def _open(path: Path) -> cv2.FileStorage:
     return fs
 
 
+def _check_rotation(R: np.ndarray, what: str) -> np.ndarray:
+    if not (np.allclose(R @ R.T, np.eye(3), atol=1e-4) and math.isclose(np.linalg.det(R), 1.0, abs_tol=1e-4)):
+        raise TakeError(f"{what} is not a rotation (not orthonormal with determinant 1)")
+    return R
+
+
 def read_calibration(take: Path, sizes: dict[str, tuple[int, int]] | None = None) -> list[Camera]:
     """Read ``intri.yml`` and ``extri.yml`` of a take.
 
@@ -190,19 +196,23 @@ def read_calibration(take: Path, sizes: dict[str, tuple[int, int]] | None = None
         dist = dist[:5] if dist.size >= 5 else np.pad(dist, (0, 5 - dist.size))
         if K[2, 2] == 0 or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise TakeError(f"{ipath}: K_{n} is not a camera matrix")
-        rvec = _mat(fe, f"R_{n}", epath, (3,), required=False)
+        rraw = _mat(fe, f"R_{n}", epath, None, required=False)
         Rot = _mat(fe, f"Rot_{n}", epath, (3, 3), required=False)
         T = _mat(fe, f"T_{n}", epath, (3,))
-        if rvec is None and Rot is None:
+        if rraw is None and Rot is None:
             raise TakeError(f"{epath}: missing R_{n}")
-        if rvec is not None:
-            R = cv2.Rodrigues(rvec.reshape(3, 1))[0]
-            if Rot is not None and not np.allclose(R, Rot, atol=1e-4):
-                raise TakeError(f"{epath}: Rot_{n} disagrees with R_{n} (Rodrigues)")
+        if Rot is not None:
+            _check_rotation(Rot, f"{epath}: Rot_{n}")
+        if rraw is not None and rraw.size == 9:  # some writers store R_ as a matrix
+            R = _check_rotation(rraw.reshape(3, 3), f"{epath}: R_{n}")
+        elif rraw is not None and rraw.size == 3:
+            R = cv2.Rodrigues(rraw.reshape(3, 1))[0]
+        elif rraw is not None:
+            raise TakeError(f"{epath}: R_{n} has {rraw.size} values, expected 3 (Rodrigues) or 9")
         else:
             R = Rot
-            if not (np.allclose(R @ R.T, np.eye(3), atol=1e-4) and math.isclose(np.linalg.det(R), 1.0, abs_tol=1e-4)):
-                raise TakeError(f"{epath}: Rot_{n} is not a rotation")
+        if Rot is not None and not np.allclose(R, Rot, atol=1e-4):
+            raise TakeError(f"{epath}: Rot_{n} disagrees with R_{n} (Rodrigues)")
         w, h = (sizes or {}).get(n, (320, 240))
         cams.append(Camera(n, K, dist, R, T, w, h))
     return cams

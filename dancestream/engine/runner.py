@@ -1,0 +1,358 @@
+"""Build and run the Dask graph of a graph file over a store.
+
+Plan (pure bookkeeping, then templates):
+  * each stage's fingerprint = plugin, version, parameters, voxel grid and its inputs'
+    fingerprints, so changing a stage invalidates what depends on it;
+  * a group made with another fingerprint is refused unless its stage is recomputed;
+  * per stage, the frames whose ``done`` flag is not set are to do.
+
+Graph (one flat task dict, linear in the number of frames):
+  * ``("setup", stage)``: the stage's one-time precomputation, shared by its tasks;
+  * ``("frames", b)``: all frame stages over block ``b`` of frames, in graph order, each
+    frame's outputs written and flagged done before the next; blocks run in parallel;
+  * ``("fold:<stage>", b)``: the fold over block ``b``, after block ``b - 1`` of the same fold
+    and after ``("frames", b)``: a sequential chain of blocks, each carrying nothing but what it
+    wrote (the next block reads frame ``t - 1`` back from the store).
+"""
+from __future__ import annotations
+
+import json
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable
+
+import numpy as np
+import zarr
+
+from dancestream.engine import store as st
+from dancestream.engine.graph import Graph
+from dancestream.engine.registry import create
+from dancestream.engine.stage import Context, FoldStage, FrameStage, Stage
+from dancestream.errors import DanceError, GraphError, StoreError
+
+Progress = Callable[[dict], None]
+
+
+class StageFailed(DanceError):
+    """A stage raised while computing a frame."""
+
+
+@dataclass
+class StagePlan:
+    stage: Stage
+    fingerprint: str
+    groups: list[str]
+    todo: np.ndarray  # frame indices to compute
+    recreated: bool = False
+
+    @property
+    def name(self) -> str:
+        return self.stage.name
+
+
+@dataclass
+class Plan:
+    store: str
+    ctx: Context
+    stages: list[StagePlan]
+    block: int
+
+    def summary(self) -> list[dict]:
+        n = self.ctx.n_frames
+        return [
+            {"stage": p.name, "kind": p.stage.kind, "todo": int(len(p.todo)), "done": n - int(len(p.todo)), "total": n, "recreated": p.recreated}
+            for p in self.stages
+        ]
+
+
+@dataclass
+class RunReport:
+    plan: Plan
+    seconds: float
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+    stage_frames: dict[str, int] = field(default_factory=dict)
+
+
+def _group(key: str) -> str:
+    if "/" not in key:
+        raise GraphError(f"variable {key!r} must be named 'group/var'")
+    return key.split("/", 1)[0]
+
+
+def make_plan(store: Any, graph: Graph, recompute: Iterable[str] = (), write: bool = True) -> Plan:
+    """Fingerprint the stages, check the store, write missing templates, list frames to do.
+
+    Parameters
+    ----------
+    store : path or URL
+    graph : Graph
+    recompute : iterable of str
+        Stage names to recompute from scratch (``"all"`` for every stage); their downstream
+        stages are recomputed too.
+    write : bool
+        When False, nothing is written (for ``status``): the plan says what a run would do.
+    """
+    store = st.store_path(store)
+    ctx = st.context(store, graph.grid)
+    root = st.open_root(store, mode="r+" if write else "r")
+    stages = [create(s.plugin, s.params) for s in graph.stages]
+    recompute = set(recompute)
+    if "all" in recompute:
+        recompute = {s.name for s in stages}
+    unknown = recompute - {s.name for s in stages}
+    if unknown:
+        raise GraphError(f"--recompute: no stage {', '.join(sorted(unknown))} in the graph; stages: {', '.join(s.name for s in stages)}")
+    producer: dict[str, tuple[str, str]] = {}  # group -> (stage, fingerprint)
+    producer["frames"] = ("ingest", str(root.attrs.get("take_fingerprint")))
+    plans, recreated_names = [], set()
+    for stage in stages:
+        outs = dict(stage.outputs(ctx))
+        statics = dict(stage.static_outputs(ctx)) if isinstance(stage, FoldStage) else {}
+        if not isinstance(stage, (FrameStage, FoldStage)):
+            raise GraphError(f"stage {stage.name!r} is neither a FrameStage nor a FoldStage")
+        upstream = []
+        for key in stage.inputs:
+            g = _group(key)
+            if g not in producer:
+                raise GraphError(f"stage {stage.name!r} reads {key!r}, which no earlier stage of the graph writes")
+            upstream.append(producer[g])
+        fp = st.fingerprint(
+            {"plugin": stage.name, "version": stage.version, "params": stage.params, "grid": ctx.grid.to_dict(), "upstream": sorted(set(upstream))}
+        )
+        groups = sorted({_group(k) for k in outs})
+        static_groups = sorted({_group(k) for k in statics})
+        for g in groups + static_groups:
+            if g in producer or g == "frames":
+                raise GraphError(f"stage {stage.name!r} writes group {g!r}, which {producer.get(g, ('ingest',))[0]} already writes")
+            producer[g] = (stage.name, fp)
+        want = stage.name in recompute or any(u[0] in recreated_names for u in upstream)
+        existing = [g for g in groups + static_groups if g in root]
+        stale = [g for g in existing if root[g].attrs.get("fingerprint") != fp]
+        if stale and not want:
+            old = root[stale[0]].attrs.get("stage", "?")
+            raise StoreError(
+                f"{store}: group '{stale[0]}' was made by {old} with other parameters (fingerprint "
+                f"{root[stale[0]].attrs.get('fingerprint')} != {fp}); rerun with --recompute {stage.name}"
+            )
+        recreate = want or len(existing) < len(groups) + len(static_groups)
+        attrs = {"stage": stage.name, "fingerprint": fp, "params": json.dumps(stage.params, sort_keys=True, default=str), "version": stage.version}
+        if recreate and write:
+            for g in groups:
+                ds, enc = st.template(ctx, {k.split("/", 1)[1]: v for k, v in outs.items() if _group(k) == g})
+                st.write_template(store, g, ds, enc, attrs)
+            for g in static_groups:
+                ds, enc = st.template(ctx, {k.split("/", 1)[1]: v for k, v in statics.items() if _group(k) == g}, per_frame=False)
+                st.write_template(store, g, ds, enc, attrs)
+        if recreate and (want or stale):
+            recreated_names.add(stage.name)
+        if recreate:
+            todo = np.arange(ctx.n_frames)
+        else:
+            ok = np.logical_and.reduce([st.done(root, g) for g in groups])
+            if isinstance(stage, FoldStage):  # a fold resumes after its last contiguous done frame
+                first = int(np.argmin(ok)) if not ok.all() else ctx.n_frames
+                todo = np.arange(first, ctx.n_frames)
+            else:
+                todo = np.flatnonzero(~ok)
+        plans.append(StagePlan(stage, fp, groups, todo, recreate and (want or bool(stale))))
+    return Plan(store, ctx, plans, graph.block)
+
+
+# --------------------------------------------------------------------------- tasks
+
+
+def _setup(stage: Stage, ctx: Context) -> Any:
+    return stage.setup(ctx)
+
+
+def _check_outputs(stage: Stage, out: dict, declared: Iterable[str], frame: int) -> None:
+    missing = set(declared) - set(out)
+    extra = set(out) - set(declared)
+    if missing or extra:
+        raise StageFailed(f"stage {stage.name!r} frame {frame}: returned {sorted(out)}, declared {sorted(declared)}")
+
+
+def frame_block(store: str, stages: list[Stage], statics: list[Any], frames: list[int], todo: dict[str, set[int]], ctx: Context) -> dict:
+    """Run the frame stages over ``frames``; returns per-stage seconds and frame counts."""
+    root = zarr.open_group(store, mode="r+")
+    secs: dict[str, float] = defaultdict(float)
+    count: dict[str, int] = defaultdict(int)
+    declared = {s.name: list(s.outputs(ctx)) for s in stages}
+    for f in frames:
+        cache: dict[str, np.ndarray] = {}
+        for stage, static in zip(stages, statics):
+            if f not in todo[stage.name]:
+                continue
+            inputs = {k: cache[k] if k in cache else st.read_frame(root, k, f) for k in stage.inputs}
+            t0 = time.perf_counter()
+            try:
+                out = stage.compute(static, inputs)
+            except DanceError:
+                raise
+            except Exception as e:  # noqa: BLE001 - name the stage and frame
+                raise StageFailed(f"stage {stage.name!r} failed on frame {f}: {type(e).__name__}: {e}") from e
+            secs[stage.name] += time.perf_counter() - t0
+            count[stage.name] += 1
+            _check_outputs(stage, out, declared[stage.name], f)
+            for k, v in out.items():
+                st.write_frame(root, k, f, v)
+            for g in sorted({_group(k) for k in out}):
+                st.mark_done(root, g, f)
+            cache.update(out)
+    return {"secs": dict(secs), "count": dict(count), "frames": list(frames)}
+
+
+def fold_block(store: str, stage: FoldStage, static: Any, frames: list[int], ctx: Context, *deps: Any) -> dict:
+    """Run a fold stage over consecutive ``frames`` (after the previous block finished)."""
+    root = zarr.open_group(store, mode="r+")
+    outs = list(stage.outputs(ctx))
+    statics = list(stage.static_outputs(ctx))
+    model: dict[str, np.ndarray] | None = None
+    prev: dict[str, np.ndarray] | None = None
+    secs, n = 0.0, 0
+    for f in frames:
+        inputs = {k: st.read_frame(root, k, f) for k in stage.inputs}
+        t0 = time.perf_counter()
+        try:
+            if f == 0:
+                model, out = stage.init(static, inputs)
+                _check_outputs(stage, model, statics, 0)
+            else:
+                if model is None:
+                    model = {k: np.asarray(root[k][...]) for k in statics}
+                if prev is None:
+                    prev = {k: st.read_frame(root, k, f - 1) for k in outs}
+                out = stage.step(static, model, prev, inputs)
+        except DanceError:
+            raise
+        except Exception as e:  # noqa: BLE001
+            raise StageFailed(f"stage {stage.name!r} failed on frame {f}: {type(e).__name__}: {e}") from e
+        secs += time.perf_counter() - t0
+        n += 1
+        _check_outputs(stage, out, outs, f)
+        if f == 0:
+            for k, v in model.items():
+                arr = root[k]
+                v = np.asarray(v)
+                if v.shape != arr.shape or v.dtype != arr.dtype:
+                    raise StoreError(f"{k}: model has shape {v.shape} {v.dtype}, store expects {arr.shape} {arr.dtype}")
+                arr[...] = v
+        for k, v in out.items():
+            st.write_frame(root, k, f, v)
+        for g in sorted({_group(k) for k in out}):
+            st.mark_done(root, g, f)
+        prev = out
+    return {"secs": {stage.name: secs}, "count": {stage.name: n}, "frames": list(frames)}
+
+
+def build_graph(plan: Plan) -> tuple[dict, list, dict]:
+    """The flat Dask task dict, its output keys, and ``key -> (stage names)`` for progress."""
+    B, n, ctx = plan.block, plan.ctx.n_frames, plan.ctx
+    dsk: dict = {}
+    frame_plans = [p for p in plan.stages if isinstance(p.stage, FrameStage)]
+    fold_plans = [p for p in plan.stages if isinstance(p.stage, FoldStage)]
+    for p in plan.stages:
+        if len(p.todo):
+            dsk[("setup", p.name)] = (_setup, p.stage, ctx)
+    owners: dict = {}
+    frame_keys: dict[int, tuple] = {}
+    todo = {p.name: set(int(f) for f in p.todo) for p in frame_plans}
+    for b0 in range(0, n, B):
+        frames = list(range(b0, min(n, b0 + B)))
+        active = [p for p in frame_plans if todo[p.name].intersection(frames)]
+        if not active:
+            continue
+        key = ("frames", b0 // B)
+        sub = {p.name: todo[p.name].intersection(frames) for p in active}
+        dsk[key] = (frame_block, plan.store, [p.stage for p in active], [("setup", p.name) for p in active], frames, sub, ctx)
+        frame_keys[b0 // B] = key
+        owners[key] = [p.name for p in active]
+    previous_fold_keys: dict[int, tuple] = {}
+    for p in fold_plans:
+        if not len(p.todo):
+            continue
+        prev_key = None
+        first = int(p.todo[0])
+        this_fold: dict[int, tuple] = {}
+        for b0 in range((first // B) * B, n, B):
+            frames = [f for f in range(b0, min(n, b0 + B)) if f >= first]
+            key = (f"fold:{p.name}", b0 // B)
+            deps = [d for d in (prev_key, frame_keys.get(b0 // B), previous_fold_keys.get(b0 // B)) if d is not None]
+            dsk[key] = (fold_block, plan.store, p.stage, ("setup", p.name), frames, ctx, *deps)
+            owners[key] = [p.name]
+            this_fold[b0 // B] = key
+            prev_key = key
+        previous_fold_keys = this_fold
+    keys = [k for k in dsk if k[0] != "setup"]
+    return dsk, keys, owners
+
+
+def run_plan(plan: Plan, scheduler: Any = None, workers: int | None = None, progress: Progress | None = None) -> RunReport:
+    """Execute a plan on the local threaded scheduler, or on a ``distributed.Client``.
+
+    Parameters
+    ----------
+    scheduler : None, "threads", "sync" or a distributed.Client
+    workers : int, optional
+        Threads for the local scheduler (default: CPU count).
+    progress : callable, optional
+        Receives events ``{"event": "start"|"advance"|"end", "stage", "done", "total"}``.
+    """
+    dsk, keys, owners = build_graph(plan)
+    n = plan.ctx.n_frames
+    done_count = {p.name: n - len(p.todo) for p in plan.stages}
+    report = RunReport(plan, 0.0)
+    emit = progress or (lambda e: None)
+    for p in plan.stages:
+        emit({"event": "start", "stage": p.name, "done": done_count[p.name], "total": n})
+    t0 = time.perf_counter()
+
+    def finished(result: dict) -> None:
+        for name, c in result["count"].items():
+            done_count[name] += c
+            report.stage_frames[name] = report.stage_frames.get(name, 0) + c
+            report.stage_seconds[name] = report.stage_seconds.get(name, 0.0) + result["secs"].get(name, 0.0)
+            emit({"event": "advance", "stage": name, "done": done_count[name], "total": n})
+
+    if keys:
+        if scheduler is None or isinstance(scheduler, str):
+            _run_local(dsk, keys, scheduler or "threads", workers, finished)
+        else:
+            _run_distributed(dsk, keys, scheduler, finished)
+    report.seconds = time.perf_counter() - t0
+    for p in plan.stages:
+        emit({"event": "end", "stage": p.name, "done": done_count[p.name], "total": n})
+    return report
+
+
+def _run_local(dsk: dict, keys: list, scheduler: str, workers: int | None, finished: Callable[[dict], None]) -> None:
+    import dask
+    from dask.callbacks import Callback
+
+    class _Done(Callback):
+        def _posttask(self, key, result, dsk, state, worker_id):  # noqa: D401
+            if isinstance(key, tuple) and key[0] != "setup":
+                finished(result)
+
+    get = dask.get if scheduler == "sync" else dask.threaded.get
+    kwargs = {} if scheduler == "sync" else {"num_workers": workers}
+    with _Done():
+        get(dsk, keys, **kwargs)
+
+
+def _run_distributed(dsk: dict, keys: list, client: Any, finished: Callable[[dict], None]) -> None:
+    from distributed import as_completed
+
+    futures = client.get(dsk, keys, sync=False)
+    for fut in as_completed(futures):
+        finished(fut.result())
+
+
+def run_graph(store: Any, graph: Graph, recompute: Iterable[str] = (), scheduler: Any = None, workers: int | None = None, progress: Progress | None = None, command: str = "") -> RunReport:
+    """Plan and run ``graph`` over ``store`` under the store's writer lock."""
+    from dancestream.engine.lock import store_lock
+
+    with store_lock(st.store_path(store), command or f"run {graph.name}"):
+        plan = make_plan(store, graph, recompute)
+        return run_plan(plan, scheduler, workers, progress)

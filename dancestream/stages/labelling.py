@@ -1,0 +1,182 @@
+"""Labelling of hull voxels: provisional labels, connectivity clean-up, volume step, final labels.
+
+All functions work on the occupied voxels only: ``idx`` ``(N, 3)`` grid indices (C order of the
+grid), ``pts`` their world centres, and ``labels`` ``(N,)`` uint8 (0 = undecided). Dense arrays
+are built only on the bounding box of the voxels involved.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from dancestream.model import shape as shp
+
+N_PARTS = 11
+_NB6 = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.int64)
+
+
+def occupied_voxels(occ: np.ndarray) -> np.ndarray:
+    """Grid indices ``(N, 3)`` of the True voxels of a dense ``(X, Y, Z)`` array (C order)."""
+    flat = np.flatnonzero(np.asarray(occ).ravel())
+    return np.stack(np.unravel_index(flat, occ.shape), axis=1).astype(np.int64)
+
+
+class Box:
+    """A dense sub-box (padded by one voxel) of the grid around a voxel set."""
+
+    def __init__(self, idx: np.ndarray, pad: int = 1) -> None:
+        self.lo = idx.min(axis=0) - pad
+        self.shape = tuple(int(s) for s in idx.max(axis=0) - self.lo + 1 + pad)
+        self.local = idx - self.lo
+
+    def dense(self, values: np.ndarray, fill: int = 0, dtype=np.uint8) -> np.ndarray:
+        a = np.full(self.shape, fill, dtype=dtype)
+        a[self.local[:, 0], self.local[:, 1], self.local[:, 2]] = values
+        return a
+
+    def gather(self, a: np.ndarray, local: np.ndarray | None = None) -> np.ndarray:
+        l = self.local if local is None else local
+        return a[l[:, 0], l[:, 1], l[:, 2]]
+
+
+def grow_into(box: Box, labels: np.ndarray, mask: np.ndarray | None = None, max_iter: int = 200) -> np.ndarray:
+    """Give undecided voxels (label 0, restricted to ``mask``) the label reached first through
+    6-connected occupied voxels (majority of decided neighbours at each layer)."""
+    lab = labels.copy()
+    dense = box.dense(lab)
+    todo = np.flatnonzero(lab == 0) if mask is None else np.flatnonzero((lab == 0) & mask)
+    for _ in range(max_iter):
+        if len(todo) == 0:
+            break
+        loc = box.local[todo]
+        counts = np.zeros((len(todo), N_PARTS + 1), dtype=np.int32)
+        rows = np.arange(len(todo))
+        for d in _NB6:
+            n = loc + d
+            nl = dense[n[:, 0], n[:, 1], n[:, 2]]
+            counts[rows, nl] += 1
+        counts[:, 0] = 0
+        best = np.argmax(counts, axis=1)
+        got = counts[rows, best] > 0
+        if not got.any():
+            break
+        sel = todo[got]
+        lab[sel] = best[got]
+        dense[box.local[sel, 0], box.local[sel, 1], box.local[sel, 2]] = best[got]
+        todo = todo[~got]
+    return lab
+
+
+def keep_largest(box: Box, labels: np.ndarray, fixed: np.ndarray | None = None) -> np.ndarray:
+    """Constraint (1): each part keeps its largest 6-connected piece; the other voxels take the
+    nearest connected label (:func:`grow_into`); voxels unreachable keep the nearest label."""
+    lab = labels.copy()
+    local = box.local
+    for p in range(1, N_PARTS + 1):
+        sel = np.flatnonzero(lab == p)
+        if len(sel) == 0:
+            continue
+        l = local[sel]
+        lo = l.min(axis=0)
+        sub = np.zeros(tuple(l.max(axis=0) - lo + 1), dtype=bool)
+        ll = l - lo
+        sub[ll[:, 0], ll[:, 1], ll[:, 2]] = True
+        comp, n = ndimage.label(sub)
+        if n <= 1:
+            continue
+        c = comp[ll[:, 0], ll[:, 1], ll[:, 2]]
+        sizes = np.bincount(c, minlength=n + 1)
+        sizes[0] = 0
+        drop = c != int(np.argmax(sizes))
+        if fixed is not None:
+            drop &= ~fixed[sel]
+        lab[sel[drop]] = 0
+    lab = grow_into(box, lab)
+    left = lab == 0
+    if left.any() and (~left).any():
+        tree = cKDTree(local[~left])
+        _, j = tree.query(local[left])
+        lab[left] = lab[~left][j]
+    return lab
+
+
+def nearest_labels(prev_idx: np.ndarray, prev_labels: np.ndarray, idx: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+    """Step 1 of the paper: each voxel at t takes the label of the nearest labelled voxel at t-1.
+
+    Voxels occupied at both times keep their label (their nearest voxel is themselves); the others
+    query a KD-tree of the t-1 boundary voxels (the nearest voxel of a set to an outside point is
+    on its boundary), so the result equals a query against all t-1 voxels.
+    """
+    prev_flat = np.ravel_multi_index(prev_idx.T, shape)
+    flat = np.ravel_multi_index(idx.T, shape)
+    order = np.argsort(prev_flat, kind="stable")
+    pos = np.searchsorted(prev_flat[order], flat)
+    pos = np.minimum(pos, len(order) - 1)
+    same = prev_flat[order][pos] == flat
+    out = np.zeros(len(idx), dtype=np.uint8)
+    out[same] = prev_labels[order][pos[same]]
+    new = np.flatnonzero(~same)
+    if len(new):
+        box = Box(prev_idx)
+        dense = box.dense(np.ones(len(prev_idx), dtype=bool), fill=0, dtype=bool)
+        interior = ndimage.binary_erosion(dense)
+        boundary = ~box.gather(interior)
+        tree = cKDTree(prev_idx[boundary])
+        _, j = tree.query(idx[new])
+        out[new] = prev_labels[boundary][j]
+    return out
+
+
+def volume_step(
+    box: Box,
+    labels: np.ndarray,
+    ratio0: np.ndarray,
+    fixed: np.ndarray | None = None,
+    tol: float = 0.1,
+    max_pass: int = 30,
+) -> tuple[np.ndarray, int]:
+    """Constraint (2): the part furthest below its frame-0 volume ratio (relative deficit) takes
+    the adjacent voxels of other parts, one layer per pass, until every deficit is below ``tol``
+    or ``max_pass`` passes. Returns the labels and the number of passes made."""
+    lab = labels.copy()
+    n = len(lab)
+    dense = box.dense(lab)
+    free = np.ones(n, dtype=bool) if fixed is None else ~fixed
+    passes = 0
+    for passes in range(1, max_pass + 1):
+        vol = np.bincount(lab, minlength=N_PARTS + 1)[1:].astype(np.float64)
+        ratio = vol / max(vol.sum(), 1.0)
+        deficit = np.where(ratio0 > 0, (ratio0 - ratio) / np.maximum(ratio0, 1e-12), -np.inf)
+        p = int(np.argmax(deficit))
+        if deficit[p] < tol:
+            passes -= 1
+            break
+        cand = np.flatnonzero((lab != p + 1) & free)
+        loc = box.local[cand]
+        touch = np.zeros(len(cand), dtype=bool)
+        for d in _NB6:
+            q = loc + d
+            touch |= dense[q[:, 0], q[:, 1], q[:, 2]] == p + 1
+        take = cand[touch]
+        if len(take) == 0:
+            break
+        need = int(np.ceil((ratio0[p] - ratio[p]) * vol.sum()))
+        if len(take) > need:  # never overshoot the target within one pass
+            take = take[:need]
+        lab[take] = p + 1
+        dense[box.local[take, 0], box.local[take, 1], box.local[take, 2]] = p + 1
+    return lab, passes
+
+
+def mahalanobis_labels(pts: np.ndarray, g_w: np.ndarray, R_w: np.ndarray, variance: np.ndarray) -> np.ndarray:
+    """Eq. (5): label of the part with the smallest Mahalanobis distance, ``(N,)`` uint8."""
+    d = np.stack([shp.mahalanobis(pts, g_w[i], R_w[i], variance[i]) for i in range(len(g_w))], axis=1)
+    return (np.argmin(d, axis=1) + 1).astype(np.uint8)
+
+
+def section_labels(pts: np.ndarray, W: np.ndarray, o: np.ndarray, section: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Label of the part with the smallest normalised capsule distance and that distance."""
+    d = np.stack([shp.section_distance(pts, W[i], o[i], section[i]) for i in range(len(W))], axis=1)
+    lab = np.argmin(d, axis=1)
+    return (lab + 1).astype(np.uint8), d[np.arange(len(pts)), lab]
