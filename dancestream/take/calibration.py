@@ -82,9 +82,12 @@ class Camera:
     def rays(self, pixels: np.ndarray) -> np.ndarray:
         """Unit world directions ``(N, 3)`` of the rays through pixel coordinates ``(N, 2)``."""
         px = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
-        norm = cv2.undistortPointsIter(
-            px, self.K, self.dist, None, None, (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
-        ).reshape(-1, 2)
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
+        if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x
+            norm = cv2.undistortPointsIter(px, self.K, self.dist, None, None, crit)
+        else:  # OpenCV 5: undistortPoints takes the criteria
+            norm = cv2.undistortPoints(px, self.K, self.dist, None, None, None, crit)
+        norm = norm.reshape(-1, 2)
         d = np.column_stack([norm, np.ones(len(norm))]) @ self.R  # R^T applied to rows
         return d / np.linalg.norm(d, axis=1, keepdims=True)
 

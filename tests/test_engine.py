@@ -1,0 +1,139 @@
+"""Engine: outputs and done flags, no recompute on rerun, fingerprints, resume of a fold, lock."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+import zarr
+
+from dancestream.engine import store as st
+from dancestream.engine.graph import parse_graph
+from dancestream.engine.lock import LOCK_NAME, store_lock
+from dancestream.engine.registry import available, create, load
+from dancestream.engine.runner import make_plan, run_graph
+from dancestream.errors import GraphError, StoreError
+from dancestream.take.ingest import ingest
+
+from conftest import write_tiny_take
+
+
+def graph(offset=30, block=2, fold=True):
+    doc = {"name": "t", "volume": {"voxel": 0.05}, "engine": {"block": block}, "stage": [{"plugin": "test.bright", "params": {"offset": offset}}]}
+    if fold:
+        doc["stage"].append({"plugin": "test.count"})
+    return parse_graph(doc)
+
+
+@pytest.fixture
+def store(tmp_path):
+    take = write_tiny_take(tmp_path / "take", frames=7)
+    s = tmp_path / "s.zarr"
+    ingest(take, s)
+    return s
+
+
+def test_outputs_done_flags_and_fold(store):
+    rep = run_graph(store, graph())
+    assert rep.stage_frames == {"test.bright": 7, "test.count": 7}
+    tree = xr.open_datatree(store, engine="zarr", consolidated=False)
+    mask = tree["tmask"].ds["mask"].values
+    img = tree["frames"].ds["image"].values
+    bg = tree["frames"].ds["background"].values
+    np.testing.assert_array_equal(mask, img.mean(-1) > bg.mean() + 30)
+    assert tree["tmask"].ds["done"].values.all() and tree["tcount"].ds["done"].values.all()
+    total = tree["tcount"].ds["total"].values
+    np.testing.assert_array_equal(total, np.cumsum(mask.sum(axis=(1, 2, 3))))
+    np.testing.assert_array_equal(tree["tmodel"].ds["first"].values, mask[0].sum(axis=(1, 2)))
+    assert tree["tcount"].attrs["stage"] == "test.count"
+
+
+def test_rerun_recomputes_nothing(store):
+    run_graph(store, graph())
+    stamp = {p: p.stat().st_mtime_ns for p in store.rglob("*") if p.is_file()}
+    rep = run_graph(store, graph())
+    assert rep.stage_frames == {}
+    assert all(s["todo"] == 0 for s in rep.plan.summary())
+    assert {p: p.stat().st_mtime_ns for p in store.rglob("*") if p.is_file() and p.name != LOCK_NAME} == stamp
+
+
+def test_resume_after_lost_frames_equals_uninterrupted(store, tmp_path):
+    run_graph(store, graph())
+    ref = xr.open_datatree(store, engine="zarr", consolidated=False)
+    ref_total = ref["tcount"].ds["total"].values.copy()
+    ref_mask = ref["tmask"].ds["mask"].values.copy()
+    root = zarr.open_group(str(store), mode="r+")
+    # as if killed: frame stage lost frames 2 and 5, fold stopped after frame 3
+    for f in (2, 5):
+        root["tmask/done"][f] = False
+        root["tmask/mask"][f] = False
+    for f in (4, 5, 6):
+        root["tcount/done"][f] = False
+        root["tcount/total"][f] = -1
+    plan = make_plan(store, graph(), write=False)
+    todo = {p.name: list(p.todo) for p in plan.stages}
+    assert todo == {"test.bright": [2, 5], "test.count": [4, 5, 6]}
+    rep = run_graph(store, graph())
+    assert rep.stage_frames == {"test.bright": 2, "test.count": 3}
+    tree = xr.open_datatree(store, engine="zarr", consolidated=False)
+    np.testing.assert_array_equal(tree["tcount"].ds["total"].values, ref_total)
+    np.testing.assert_array_equal(tree["tmask"].ds["mask"].values, ref_mask)
+
+
+def test_other_parameters_are_refused_unless_recomputed(store):
+    run_graph(store, graph(offset=30))
+    with pytest.raises(StoreError, match=r"other parameters.*--recompute test\.bright"):
+        run_graph(store, graph(offset=10))
+    rep = run_graph(store, graph(offset=10), recompute=["test.bright"])
+    # the fold reads the recomputed masks, so it is recomputed too
+    assert rep.stage_frames == {"test.bright": 7, "test.count": 7}
+    tree = xr.open_datatree(store, engine="zarr", consolidated=False)
+    img, bg = tree["frames"].ds["image"].values, tree["frames"].ds["background"].values
+    np.testing.assert_array_equal(tree["tmask"].ds["mask"].values, img.mean(-1) > bg.mean() + 10)
+
+
+def test_graph_errors_are_one_line():
+    with pytest.raises(GraphError, match="unknown stage 'nope'; available: .*hull.carve"):
+        create("nope")
+    with pytest.raises(GraphError, match="no \\[\\[stage\\]\\]"):
+        parse_graph({"name": "x"})
+    assert {"silhouette.chroma", "hull.carve", "colour.closest_to_mean"} <= set(available())
+
+
+def test_stage_reading_an_unwritten_group_is_refused(store):
+    g = parse_graph({"stage": [{"plugin": "test.count"}]})
+    with pytest.raises(GraphError, match="reads 'tmask/mask', which no earlier stage"):
+        make_plan(store, g, write=False)
+
+
+def test_builtin_stages_load_through_entry_points():
+    cls = load("hull.carve")
+    assert cls.__module__ == "dancestream.stages.hull"
+
+
+def test_lock_refuses_a_second_writer_and_a_killed_one_does_not_stick(store):
+    code = textwrap.dedent(
+        f"""
+        import time
+        from dancestream.engine.lock import store_lock
+        with store_lock({str(store)!r}, "sleeper"):
+            print("locked", flush=True)
+            time.sleep(60)
+        """
+    )
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "locked"
+        with pytest.raises(StoreError, match=rf"in use by another run \(pid {p.pid} .*sleeper"):
+            run_graph(store, graph())
+    finally:
+        p.kill()
+        p.wait()
+    assert (store / LOCK_NAME).exists()  # SIGKILL left it behind ...
+    run_graph(store, graph())  # ... and it is taken over as stale
+    assert not (store / LOCK_NAME).exists()
