@@ -135,7 +135,15 @@ def make_plan(store: Any, graph: Graph, recompute: Iterable[str] = (), write: bo
                 f"{store}: group '{stale[0]}' was made by {old} with other parameters (fingerprint "
                 f"{root[stale[0]].attrs.get('fingerprint')} != {fp}); rerun with --recompute {stage.name}"
             )
-        recreate = want or len(existing) < len(groups) + len(static_groups)
+        # a template is complete when every declared variable (and done flag) exists: a run
+        # killed while writing templates leaves an incomplete group, which is simply rewritten
+        declared: dict[str, set[str]] = defaultdict(set)
+        for k in list(outs) + list(statics):
+            declared[_group(k)].add(k.split("/", 1)[1])
+        for g in groups:
+            declared[g].add("done")
+        complete = all(g in root and declared[g] <= set(root[g].array_keys()) for g in groups + static_groups)
+        recreate = want or not complete
         attrs = {"stage": stage.name, "fingerprint": fp, "params": json.dumps(stage.params, sort_keys=True, default=str), "version": stage.version}
         if recreate and write:
             for g in groups:
