@@ -57,6 +57,10 @@ class BrightMask(FrameStage):
         return {"level": float(ctx.background.mean()) + float(self.params.get("offset", 30))}
 
     def compute(self, static, inputs):
+        if self.params.get("sleep"):
+            import time
+
+            time.sleep(float(self.params["sleep"]))
         return {"tmask/mask": inputs["frames/image"].mean(axis=-1) > static["level"]}
 
 
