@@ -104,7 +104,9 @@ def _print_times(report) -> None:
     click.echo(f"done in {report.seconds:.1f} s")
     for name, secs in report.stage_seconds.items():
         n = report.stage_frames.get(name, 0)
-        click.echo(f"  {name:<24} {n:>6} frames  {1000 * secs / max(n, 1):8.1f} ms/frame")
+        setup = report.setup_seconds.get(name)
+        extra = f"  (set-up {setup:.2f} s)" if setup is not None else ""
+        click.echo(f"  {name:<24} {n:>6} frames  {1000 * secs / max(n, 1):8.1f} ms/frame{extra}")
 
 
 @click.command()

@@ -72,6 +72,7 @@ class RunReport:
     seconds: float
     stage_seconds: dict[str, float] = field(default_factory=dict)
     stage_frames: dict[str, int] = field(default_factory=dict)
+    setup_seconds: dict[str, float] = field(default_factory=dict)
 
 
 def _group(key: str) -> str:
@@ -171,7 +172,13 @@ def make_plan(store: Any, graph: Graph, recompute: Iterable[str] = (), write: bo
 
 
 def _setup(stage: Stage, ctx: Context) -> Any:
-    return stage.setup(ctx)
+    t0 = time.perf_counter()
+    static = stage.setup(ctx)
+    _SETUP_SECONDS[stage.name] = time.perf_counter() - t0  # read by local runs only
+    return static
+
+
+_SETUP_SECONDS: dict[str, float] = {}
 
 
 def _check_outputs(stage: Stage, out: dict, declared: Iterable[str], frame: int) -> None:
@@ -329,6 +336,7 @@ def run_plan(plan: Plan, scheduler: Any = None, workers: int | None = None, prog
         else:
             _run_distributed(dsk, keys, scheduler, finished)
     report.seconds = time.perf_counter() - t0
+    report.setup_seconds = {p.name: _SETUP_SECONDS.pop(p.name) for p in plan.stages if p.name in _SETUP_SECONDS}
     for p in plan.stages:
         emit({"event": "end", "stage": p.name, "done": done_count[p.name], "total": n})
     return report
