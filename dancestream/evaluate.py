@@ -177,6 +177,13 @@ def evaluate_store(store: Any, gt: Path, frames: slice | None = None) -> dict[st
                     "iou": {p: float(np.nanmean([s["iou"][p] for s in ls])) for p in PARTS},
                     "frames": int(len(fr)),
                 }
+    take_dir = _gt_path(gt).parent
+    if (take_dir / "heldout").is_dir() and "colour" in root and len(ready("colour")):
+        from dancestream.export.render import heldout_error
+        from dancestream.query import open_store
+
+        result["heldout"] = heldout_error(open_store(store), take_dir)
+        result["heldout"].pop("per_frame", None)
     if "pose" in root and "joint_position" in root["pose"]:
         fr = ready("pose")
         if len(fr):

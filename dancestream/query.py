@@ -146,6 +146,16 @@ class PartVoxels:
         """Mean voxel centre (3,), NaN when the part is empty."""
         return self.points.mean(axis=0) if len(self.points) else np.full(3, np.nan)
 
+    def to_dataset(self) -> xr.Dataset:
+        """As an :class:`xarray.Dataset` along a ``voxel`` dimension (``position``, ``colour``, ``surface``)."""
+        return xr.Dataset(
+            {"position": (("voxel", "xyz"), self.points, {"units": "m"}),
+             "colour": (("voxel", "channel"), self.colours),
+             "surface": (("voxel",), self.surface)},
+            coords={"xyz": np.array(["x", "y", "z"], dtype=object), "channel": np.array(["r", "g", "b"], dtype=object)},
+            attrs={"part": self.part, "frame": self.frame, "voxel_size_m": self.voxel},
+        )
+
 
 @dataclass
 class FrameVoxels:
@@ -337,21 +347,23 @@ class DanceAccessor:
             raise StoreError(f"labels must be 'part' or 'provisional', got {labels!r}")
         return f"labels/{labels}"
 
-    def voxels(self, frame: int, labels: str = "part", surface_only: bool = False) -> FrameVoxels:
+    def voxels(self, frame: int, labels: str | None = "part", surface_only: bool = False) -> FrameVoxels:
         """All occupied voxels of a frame (hull, with colours and labels where those are done).
 
         The occupancy is ``hull/occupancy``; when the hull is not done but labels are, the
         labelled voxels. Surface flags come from ``colour/surface`` when colour is done, else
-        from the occupancy (voxels with an empty 6-neighbour).
+        from the occupancy (voxels with an empty 6-neighbour). ``labels=None`` skips reading
+        labels (all 0).
         """
-        key = self.labels_group_var(labels)
+        key = self.labels_group_var(labels or "part")
         i = self.index(frame)
-        has_labels = self.has("labels", key.split("/")[1]) and bool(self.done("labels")[i])
+        has_labels = labels is not None and self.has("labels", key.split("/")[1]) and bool(self.done("labels")[i])
         has_colour = self.has("colour", "rgb") and bool(self.done("colour")[i])
         lab = self.read(key, frame) if has_labels else None
         if self.has("hull", "occupancy") and self.done("hull")[i]:
             occ = self.read("hull/occupancy", frame).astype(bool)
-        elif lab is not None:
+        elif self.has("labels", key.split("/")[1]) and self.done("labels")[i]:
+            lab = lab if lab is not None else self.read(key, frame)
             occ = lab > 0
         else:
             self.index(frame, "hull")  # raises the clear "not done" error
@@ -363,7 +375,7 @@ class DanceAccessor:
         mask = surf if surface_only else occ
         idx = np.nonzero(mask)
         points = self.grid.centres(np.stack(idx, axis=1)) if len(idx[0]) else np.zeros((0, 3))
-        lv = lab[idx].astype(np.uint8) if lab is not None else np.zeros(len(points), np.uint8)
+        lv = lab[idx].astype(np.uint8) if (lab is not None and has_labels) else np.zeros(len(points), np.uint8)
         sv = surf[idx]
         if has_colour:
             rgb = self.frame("colour", frame)["rgb"]
@@ -412,44 +424,71 @@ class DanceAccessor:
         return PartVoxels(part, int(frame), points, surf, cols, self.grid.voxel)
 
     # ----------------------------------------------------------------- over time
-    def _label_stats(self, labels: str) -> tuple[np.ndarray, np.ndarray]:
-        """Per frame and part: voxel counts ``(F, 11)`` and coordinate sums ``(F, 11, 3)``; NaN where not done."""
+    def _selection(self, frames: Any) -> np.ndarray:
+        """Positions along ``frame`` of a selection: None (all), ``"a:b"``, a slice or frame numbers."""
+        all_frames = self.frames
+        if frames is None:
+            return np.arange(len(all_frames))
+        if isinstance(frames, slice):
+            frames = f"{'' if frames.start is None else frames.start}:{'' if frames.stop is None else frames.stop}" + (
+                f":{frames.step}" if frames.step else "")
+        if isinstance(frames, str):
+            sel = parse_frames(frames, all_frames)
+        else:
+            sel = np.atleast_1d(np.asarray(frames, dtype=np.int64))
+        return np.array([self.index(int(f)) for f in sel], dtype=np.int64)
+
+    def _label_stats(self, labels: str, frames: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per selected frame and part: voxel counts ``(F, 11)``, coordinate sums ``(F, 11, 3)`` (voxel
+        index units) and the frame positions; NaN where not done. Frames are read in a few threads
+        (zarr decompression releases the GIL), one frame at a time each."""
+        from concurrent.futures import ThreadPoolExecutor
+
         key = self.labels_group_var(labels)
-        frames = self.frames
-        counts = np.full((len(frames), len(PARTS)), np.nan)
-        sums = np.full((len(frames), len(PARTS), 3), np.nan)
+        pos = self._selection(frames)
+        counts = np.full((len(pos), len(PARTS)), np.nan)
+        sums = np.full((len(pos), len(PARTS), 3), np.nan)
         if not self.has("labels", key.split("/")[1]):
-            return counts, sums
+            return counts, sums, pos
         done = self.done("labels")
         da = self._tree["labels"][key.split("/")[1]]
         n = len(PARTS) + 1
-        for i in np.flatnonzero(done):
+
+        def stats(i: int) -> tuple[np.ndarray, np.ndarray]:
             lab = np.asarray(da.isel(frame=int(i)).values)
             idx = np.nonzero(lab)
             lv = lab[idx].astype(np.int64)
             c = np.bincount(lv, minlength=n)[1:n]
-            counts[i] = c
-            for a in range(3):
-                sums[i, :, a] = np.bincount(lv, weights=idx[a].astype(np.float64), minlength=n)[1:n]
-        return counts, sums
+            sm = np.stack([np.bincount(lv, weights=idx[a].astype(np.float64), minlength=n)[1:n] for a in range(3)], axis=1)
+            return c, sm
 
-    def _frame_coords(self) -> dict[str, Any]:
-        frames = self.frames
+        todo = [k for k, i in enumerate(pos) if done[i]]
+        with ThreadPoolExecutor(max_workers=4) as ex:
+            for k, (c, sm) in zip(todo, ex.map(stats, [int(pos[k]) for k in todo])):
+                counts[k], sums[k] = c, sm
+        return counts, sums, pos
+
+    def _frame_coords(self, pos: np.ndarray) -> dict[str, Any]:
+        frames = self.frames[pos]
         return {"frame": frames, "time": ("frame", frames / self.fps), "part": np.array(PARTS, dtype=object)}
 
-    def volume(self, labels: str = "part") -> xr.DataArray:
-        """Volume of each part over time, ``(frame, part)`` in m^3; NaN on frames not done."""
-        counts, _ = self._label_stats(labels)
-        return xr.DataArray(counts * self.grid.voxel**3, dims=("frame", "part"), coords=self._frame_coords(),
+    def volume(self, labels: str = "part", frames: Any = None) -> xr.DataArray:
+        """Volume of each part over time, ``(frame, part)`` in m^3; NaN on frames not done.
+
+        ``frames`` selects: None (all), ``"a:b"``, a slice of frame numbers or a list of them.
+        """
+        counts, _, pos = self._label_stats(labels, frames)
+        return xr.DataArray(counts * self.grid.voxel**3, dims=("frame", "part"), coords=self._frame_coords(pos),
                             name="volume", attrs={"units": "m3", "long_name": f"part volume ({labels} labels)"})
 
-    def volume_ratio(self, labels: str = "part") -> xr.DataArray:
-        """Each part's share of the labelled volume, divided by its share at the first done frame.
+    def volume_ratio(self, labels: str = "part", frames: Any = None) -> xr.DataArray:
+        """Each part's share of the labelled volume, divided by its share at the first done frame
+        of the selection.
 
         1.0 means the part kept its frame-0 proportion (constraint 2 of the method); NaN on
         frames not done.
         """
-        v = self.volume(labels)
+        v = self.volume(labels, frames)
         share = v / v.sum("part", min_count=1)
         ok = np.flatnonzero(np.isfinite(share.values).all(axis=1))
         if len(ok) == 0:
@@ -458,14 +497,15 @@ class DanceAccessor:
         out = share / ref.where(ref > 0)
         return out.rename("volume_ratio").assign_attrs(units="1", long_name="volume share / share at first done frame")
 
-    def centroid(self, labels: str = "part") -> xr.DataArray:
-        """Centroid of each part's voxels over time, ``(frame, part, xyz)`` in m; NaN on frames not done."""
-        counts, sums = self._label_stats(labels)
+    def centroid(self, labels: str = "part", frames: Any = None) -> xr.DataArray:
+        """Centroid of each part's voxels over time, ``(frame, part, xyz)`` in m; NaN on frames not done
+        (and for parts without voxels)."""
+        counts, sums, pos = self._label_stats(labels, frames)
         with np.errstate(invalid="ignore", divide="ignore"):
             idx = sums / counts[..., None]
         lo = np.asarray(self.grid.lo)
         cen = lo + (idx + 0.5) * self.grid.voxel
-        coords = self._frame_coords()
+        coords = self._frame_coords(pos)
         coords["xyz"] = np.array(["x", "y", "z"], dtype=object)
         return xr.DataArray(cen, dims=("frame", "part", "xyz"), coords=coords, name="centroid",
                             attrs={"units": "m", "long_name": f"part centroid ({labels} labels)"})

@@ -277,7 +277,8 @@ def make_store(
         dsets["pose"] = xr.Dataset(
             {"joint_position": (("frame", "joint", "xyz"), jpos, {"units": "m"}),
              "joint_angle": (("frame", "part", "xyz"), ROTV, {"units": "rad"}),
-             "fit_score": (("frame", "part"), score), "done": ("frame", done_flags("pose"))},
+             "fit_score": (("frame", "part"), score), "reseeded": (("frame", "part"), (score < 0.5).astype(np.uint8)),
+             "done": ("frame", done_flags("pose"))},
             coords={**fcoords, "joint": _obj(JOINTS), "part": _obj(PARTS), "xyz": _obj("xyz")},
         )
     if "model" in groups:
@@ -307,3 +308,26 @@ def make_store(
                         [cv2.IMWRITE_JPEG_QUALITY, 95])
     return {"joints": J, "labels": LAB, "rgb": RGB, "surface": SURF, "cams": cams, "heldout": held, "grid": grid,
             "rotvec": ROTV, "masks": masks, "images": imgs}
+
+
+def write_take(take_dir: Path, n_frames: int = 3, n_cameras: int = 4, width: int = 160, height: int = 120,
+               grid: Grid = GRID) -> Path:
+    """A take folder in the EasyMocap layout (DESIGN section 2) of the capsule body, PNG images."""
+    take_dir = Path(take_dir)
+    cams = cameras(n_cameras, width, height)
+    write_calibration(take_dir, cams)
+    base = np.array([COLOUR[p] for p in PARTS], np.uint8)
+    (take_dir / "background").mkdir(parents=True, exist_ok=True)
+    bgs = [background(c, i) for i, c in enumerate(cams)]
+    for c, bg in zip(cams, bgs):
+        cv2.imwrite(str(take_dir / "background" / f"{c.name}.png"), cv2.cvtColor(bg, cv2.COLOR_RGB2BGR))
+        (take_dir / "images" / c.name).mkdir(parents=True, exist_ok=True)
+    for t in range(n_frames):
+        lab, _ = body_voxels(pose(t)[0], grid)
+        idx = np.nonzero(lab)
+        pts = grid.centres(np.stack(idx, 1))
+        cols = base[lab[idx] - 1]
+        for c, bg in zip(cams, bgs):
+            img, _ = draw(c, pts, cols, grid.voxel, bg)
+            cv2.imwrite(str(take_dir / "images" / c.name / f"{t:06d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    return take_dir

@@ -17,6 +17,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+import dancestream.query  # noqa: F401  (registers the .dance accessor)
 from dancestream.errors import StoreError
 from dancestream.model.skeleton import BONES, JOINTS, PARTS
 
@@ -46,7 +47,7 @@ JOINT_PART: dict[str, str] = {**{b[0]: p for p, b in BONES.items()}, "pelvis": "
                               "r_wrist": "R-ForeArm", "l_wrist": "L-ForeArm", "r_ankle": "R-Shin", "l_ankle": "L-Shin"}
 
 FONT = cv2.FONT_HERSHEY_SIMPLEX
-WHITE, BLACK, GREY, RED = (255, 255, 255), (0, 0, 0), (120, 120, 120), (220, 30, 30)
+WHITE, BLACK, GREY, RED, ORANGE = (255, 255, 255), (0, 0, 0), (120, 120, 120), (220, 30, 30), (240, 140, 0)
 
 
 def write_png(image: np.ndarray, out: Path) -> Path:
@@ -63,7 +64,7 @@ def text(img: np.ndarray, s: str, org: tuple[int, int], scale: float = 0.45, col
     """Anti-aliased text with a dark shadow for legibility."""
     x, y = int(org[0]), int(org[1])
     if shadow:
-        cv2.putText(img, s, (x + 1, y + 1), FONT, scale, BLACK, thick + 1, cv2.LINE_AA)
+        cv2.putText(img, s, (x + 1, y + 1), FONT, scale, BLACK, thick, cv2.LINE_AA)
     cv2.putText(img, s, (x, y), FONT, scale, colour, thick, cv2.LINE_AA)
 
 
@@ -172,11 +173,11 @@ def voxel_views(tree, frame: int, joints: np.ndarray | None, width: int, height:
     has_vox = (acc.has("hull", "occupancy") and acc.done("hull")[i]) or (acc.has("labels") and acc.done("labels")[i])
     if not has_vox:
         return [placeholder(width, height, f"no hull at frame {frame}") for _ in range(2 * len(azimuths))]
-    vox = acc.voxels(frame, surface_only=True)
+    full = acc.voxels(frame)
+    vox = full.select(full.surface)
     grid = acc.grid
     idx = grid.index(vox.points)
     occ = np.zeros(grid.shape, bool)
-    full = acc.voxels(frame)
     occ[tuple(grid.index(full.points).T)] = True
     normals = normals_from_occupancy(occ, idx) if len(idx) else None
     colour_panels, label_panels = [], []
@@ -188,17 +189,17 @@ def voxel_views(tree, frame: int, joints: np.ndarray | None, width: int, height:
         else:
             grey = shade(vox.points, np.full((len(vox.points), 3), 210.0), normals)
             img = splat(vox.points, grey, vox.voxel, cam, (25, 25, 25)).image
-            title = "hull (no colour)"
+            title = "hull"
         if joints is not None:
             draw_skeleton(img, cam, joints, 1)
-        text(img, f"{title}, view {az:+.0f} deg", (6, 16))
+        text(img, f"{title}, az {az:+.0f}", (6, 16))
         colour_panels.append(img)
         if vox.has_labels:
             cols = shade(vox.points, LABEL_LUT[vox.labels].astype(float), normals)
             img = splat(vox.points, cols, vox.voxel, cam, (25, 25, 25)).image
             if joints is not None:
                 draw_skeleton(img, cam, joints, 1)
-            text(img, f"labels, view {az:+.0f} deg", (6, 16))
+            text(img, f"labels, az {az:+.0f}", (6, 16))
         else:
             img = placeholder(width, height, f"no labels at frame {frame}")
         label_panels.append(img)
@@ -246,8 +247,8 @@ def write_sheet(tree, frame: int, out: Path) -> Path:
 # --------------------------------------------------------------------------- plots
 
 
-def nice_ticks(lo: float, hi: float, n: int = 5) -> np.ndarray:
-    """Round tick values covering ``[lo, hi]``."""
+def nice_ticks(lo: float, hi: float, n: int = 5, integer: bool = False) -> np.ndarray:
+    """Round tick values covering ``[lo, hi]`` (whole numbers only with ``integer``)."""
     if not np.isfinite(lo) or not np.isfinite(hi):
         return np.array([0.0, 1.0])
     if hi <= lo:
@@ -255,7 +256,9 @@ def nice_ticks(lo: float, hi: float, n: int = 5) -> np.ndarray:
     raw = (hi - lo) / max(n, 1)
     mag = 10 ** math.floor(math.log10(raw))
     step = next(s * mag for s in (1, 2, 2.5, 5, 10) if s * mag >= raw)
-    return np.arange(math.floor(lo / step) * step, hi + step * 0.5, step)
+    if integer:
+        step = max(1.0, float(round(step))) if step >= 1 else 1.0
+    return np.arange(math.floor(lo / step) * step, math.ceil(hi / step - 1e-9) * step + step * 0.5, step)
 
 
 class Axes:
@@ -264,7 +267,8 @@ class Axes:
     def __init__(self, width: int, height: int, title: str, xlabel: str, ylabel: str, xlim, ylim):
         self.img = np.full((height, width, 3), 250, np.uint8)
         self.l, self.r, self.t, self.b = 58, width - 12, 26, height - 36
-        xt, yt = nice_ticks(*xlim), nice_ticks(*ylim)
+        self.integer_x = xlabel == "frame"
+        xt, yt = nice_ticks(*xlim, integer=self.integer_x), nice_ticks(*ylim)
         self.xlim = (min(xlim[0], xt[0]), max(xlim[1], xt[-1])) if xlim[1] > xlim[0] else (xlim[0] - 0.5, xlim[0] + 0.5)
         self.ylim = (yt[0], yt[-1])
         cv2.rectangle(self.img, (self.l, self.t), (self.r, self.b), (60, 60, 60), 1)
@@ -274,7 +278,7 @@ class Axes:
             s = f"{v:g}"
             (tw, _), _ = cv2.getTextSize(s, FONT, 0.38, 1)
             cv2.putText(self.img, s, (self.l - tw - 4, y + 4), FONT, 0.38, (40, 40, 40), 1, cv2.LINE_AA)
-        for v in nice_ticks(*self.xlim):
+        for v in nice_ticks(*self.xlim, integer=self.integer_x):
             if self.xlim[0] - 1e-9 <= v <= self.xlim[1] + 1e-9:
                 x = self._x(v)
                 cv2.line(self.img, (x, self.b), (x, self.b + 4), (60, 60, 60), 1)
@@ -331,6 +335,16 @@ def _range(a: np.ndarray, pad: float = 0.05, fallback=(0.0, 1.0)) -> tuple[float
     return lo - pad * d, hi + pad * d
 
 
+def hull_volume(tree) -> np.ndarray:
+    """Hull volume per frame (m^3), NaN on frames whose hull is not done."""
+    acc = tree.dance
+    out = np.full(len(acc.frames), np.nan)
+    occ = tree["hull"]["occupancy"]
+    for i in np.flatnonzero(acc.done("hull")):
+        out[i] = float(np.count_nonzero(occ.isel(frame=int(i)).values)) * acc.grid.voxel**3
+    return out
+
+
 def plots(tree, threshold: float = 0.5, width: int = 560, height: int = 300) -> np.ndarray:
     """The plots over time as an RGB image (see :func:`write_plots`)."""
     acc = tree.dance
@@ -358,6 +372,11 @@ def plots(tree, threshold: float = 0.5, width: int = 560, height: int = 300) -> 
         for k, p in enumerate(PARTS):
             ax.line(frames, vr[:, k], PART_COLOURS[p], 2)
         panels.append(ax.img)
+    elif acc.has("hull", "occupancy") and acc.done("hull").any():
+        vol = hull_volume(tree)
+        ax = Axes(width, height, "hull volume (no labels yet)", "frame", "litres", xlim, _range(vol * 1e3))
+        ax.line(frames, vol * 1e3, (60, 60, 60), 2)
+        panels.append(ax.img)
     else:
         panels.append(placeholder(width, height, "no labels: volume ratios unavailable"))
     if fails is not None:
@@ -371,6 +390,15 @@ def plots(tree, threshold: float = 0.5, width: int = 560, height: int = 300) -> 
         fk = np.argwhere(fails)
         if len(fk):
             ax.crosses(frames[fk[:, 0]], fs[fk[:, 0], fk[:, 1]], RED)
+        if acc.has("pose", "reseeded"):
+            rs = np.asarray(tree["pose"]["reseeded"].values) > 0
+            rs &= acc.done("pose")[:, None]
+            for fi, k in np.argwhere(rs):
+                x, y = int(ax._x(frames[fi])), int(ax._y(np.clip(np.nan_to_num(fs[fi, k]), 0, 1)))
+                tri = np.array([[x, y - 6], [x - 5, y + 4], [x + 5, y + 4]], np.int32)
+                cv2.polylines(ax.img, [tri], True, ORANGE, 2, cv2.LINE_AA)
+            if rs.any():
+                text(ax.img, "triangle: part re-seeded", (ax.r - 190, ax.t + 16), 0.4, ORANGE, shadow=False)
         panels.append(ax.img)
         n_bad = int(fails.any(axis=1).sum())
         first = {p: int(frames[np.argmax(fails[:, k])]) for k, p in enumerate(PARTS) if fails[:, k].any()}

@@ -14,6 +14,7 @@ from typing import Iterable, Iterator
 import cv2
 import numpy as np
 
+import dancestream.query  # noqa: F401  (registers the .dance accessor)
 from dancestream.errors import DanceError, StoreError, TakeError
 from dancestream.take.calibration import Camera, look_at
 
@@ -122,8 +123,15 @@ def normals_from_occupancy(occ: np.ndarray, index: np.ndarray) -> np.ndarray:
     """Outward unit normals at voxel indices ``(N, 3)`` from the smoothed occupancy's gradient."""
     from scipy import ndimage
 
-    f = ndimage.gaussian_filter(occ.astype(np.float32), 1.0)
-    g = np.stack([ndimage.sobel(f, axis=a)[tuple(index.T)] for a in range(3)], axis=1)
+    index = np.asarray(index, np.int64).reshape(-1, 3)
+    if len(index) == 0:
+        return np.zeros((0, 3))
+    lo = np.maximum(index.min(axis=0) - 4, 0)
+    hi = np.minimum(index.max(axis=0) + 5, occ.shape)
+    sub = occ[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]].astype(np.float32)  # only around the voxels asked for
+    f = ndimage.gaussian_filter(sub, 1.0)
+    local = tuple((index - lo).T)
+    g = np.stack([ndimage.sobel(f, axis=a)[local] for a in range(3)], axis=1)
     n = -g
     ln = np.linalg.norm(n, axis=1, keepdims=True)
     return np.where(ln > 1e-9, n / np.maximum(ln, 1e-9), np.array([0.0, 0.0, 1.0]))
@@ -199,10 +207,11 @@ def write_video(frames: Iterable[np.ndarray], out: Path, fps: float) -> int:
 def frame_points(tree, frame: int) -> tuple[np.ndarray, np.ndarray, float]:
     """Surface voxel centres and their colours at ``frame`` (shaded grey from the hull if colour is not done)."""
     acc = tree.dance
-    vox = acc.voxels(frame, surface_only=True)
+    vox = acc.voxels(frame, labels=None, surface_only=True)
     if vox.has_colour:
         return vox.points, vox.colours, vox.voxel
-    occ = acc.read("hull/occupancy", frame).astype(bool)
+    occ = np.zeros(acc.grid.shape, bool)
+    occ[tuple(acc.grid.index(acc.voxels(frame, labels=None).points).T)] = True
     idx = acc.grid.index(vox.points)
     grey = np.full((len(vox.points), 3), 200.0)
     return vox.points, shade(vox.points, grey, normals_from_occupancy(occ, idx)), vox.voxel
@@ -229,8 +238,9 @@ def render_video(tree, out: Path, cameras: list[Camera] | Camera | None = None, 
     sel = avail if frames is None else np.asarray([f for f in frames if f in set(avail.tolist())])
     if len(sel) == 0:
         raise StoreError(f"nothing to render: no selected frame is done for colour or hull (done: {len(avail)} frames)")
-    if cameras is None:
-        pts, _, _ = frame_points(tree, int(sel[0]))
+    if cameras is None:  # frame the dancer at the first, middle and last frames
+        probe = sorted({int(sel[0]), int(sel[len(sel) // 2]), int(sel[-1])})
+        pts = np.concatenate([acc.voxels(f, labels=None, surface_only=True).points for f in probe])
         cameras = orbit(pts, len(sel), size[0], size[1], turns=turns)
     return write_video((img for _, img in render_frames(tree, cameras, sel)), out, fps or acc.fps)
 
@@ -281,17 +291,36 @@ def person_mask(image: np.ndarray, background: np.ndarray, threshold: float = 40
     return m.astype(bool)
 
 
-def heldout_error(tree, take_dir: Path, camera: str | None = None, frames=None) -> dict:
+def _true_masks(take_dir: Path, name: str):
+    """The held-out camera's true silhouettes from a synthetic take's ``gt.zarr`` (None if absent)."""
+    gt = take_dir / "gt.zarr"
+    if not gt.exists():
+        return None
+    import xarray as xr
+
+    try:
+        ds = xr.open_zarr(str(gt), consolidated=False)
+    except Exception:  # noqa: BLE001 - a foreign or partial gt.zarr: fall back to the background
+        return None
+    if "heldout_mask" not in ds or "heldout" not in ds.coords or name not in [str(v) for v in ds["heldout"].values]:
+        return None
+    return ds["heldout_mask"].sel(heldout=name)
+
+
+def heldout_error(tree, take_dir: Path, camera: str | None = None, frames=None, max_frames: int | None = 30) -> dict:
     """Render the store from the take's left-out camera and compare with its real images.
 
     The take's ``heldout/`` folder holds that camera's ``intri.yml``/``extri.yml`` and
-    ``images/<name>/``; the person's pixels are those that differ from ``heldout/background/<name>.jpg``
-    (when present; else the rendered pixels).
+    ``images/<name>/``. The person's pixels are the true silhouette from the take's ``gt.zarr``
+    (``heldout_mask``) on synthetic takes; else those that differ from
+    ``heldout/background/<name>.jpg``; else the rendered pixels.
+
+    ``max_frames`` caps the frames compared (evenly spaced over the colour-done frames; None: all).
 
     Returns
     -------
     dict
-        ``camera``, ``frames`` (count compared), ``mae_rgb`` (mean absolute RGB error, 0-255, on
+        ``camera``, ``person_pixels`` (their source), ``frames`` (count compared), ``mae_rgb`` (mean absolute RGB error, 0-255, on
         person pixels the render covers), ``mask_iou`` (rendered vs real person pixels),
         ``coverage`` (share of person pixels the render covers), ``per_frame`` (MAE per frame).
     """
@@ -311,9 +340,12 @@ def heldout_error(tree, take_dir: Path, camera: str | None = None, frames=None) 
         if p.is_file():
             bg = cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)
             break
+    truth = _true_masks(Path(take_dir), cam.name)
     acc = tree.dance
     done = acc.done("colour")
     want = acc.frames[done] if frames is None else [f for f in frames if f in set(acc.frames[done].tolist())]
+    if max_frames is not None and len(want) > max_frames:  # evenly spaced, first and last included
+        want = [want[int(round(k))] for k in np.linspace(0, len(want) - 1, max_frames)]
     abs_sum, n_px, inter, union, covered, person = 0.0, 0, 0, 0, 0, 0
     per_frame = {}
     for f in want:
@@ -328,7 +360,10 @@ def heldout_error(tree, take_dir: Path, camera: str | None = None, frames=None) 
             raise TakeError(f"{files[i]}: image is {real.shape[1]}x{real.shape[0]}, calibration says {cam.width}x{cam.height}")
         pts, cols, voxel = frame_points(tree, int(f))
         r = splat(pts, cols, voxel, cam)
-        pm = person_mask(real, bg) if bg is not None else r.mask
+        if truth is not None and i < truth.sizes["frame"]:
+            pm = np.asarray(truth.isel(frame=i).values, bool)
+        else:
+            pm = person_mask(real, bg) if bg is not None else r.mask
         both = pm & r.mask
         err = np.abs(r.image.astype(np.int16) - real.astype(np.int16))[both]
         if both.any():
@@ -343,6 +378,7 @@ def heldout_error(tree, take_dir: Path, camera: str | None = None, frames=None) 
         raise StoreError(f"heldout camera {cam.name}: no frame to compare (colour done frames: {int(done.sum())})")
     return {
         "camera": cam.name,
+        "person_pixels": "ground truth" if truth is not None else ("background difference" if bg is not None else "rendered"),
         "frames": len(per_frame),
         "mae_rgb": abs_sum / max(n_px, 1),
         "mask_iou": inter / max(union, 1),
