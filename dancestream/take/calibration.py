@@ -88,7 +88,8 @@ class Camera:
         else:  # OpenCV 5: undistortPoints takes the criteria
             norm = cv2.undistortPoints(px, self.K, self.dist, None, None, None, crit)
         norm = norm.reshape(-1, 2)
-        d = np.column_stack([norm, np.ones(len(norm))]) @ self.R  # R^T applied to rows
+        # R^T applied to rows; einsum avoids OpenBLAS thread contention on tall (N, 3) products
+        d = np.einsum("ni,ij->nj", np.column_stack([norm, np.ones(len(norm))]), self.R)
         return d / np.linalg.norm(d, axis=1, keepdims=True)
 
     def as_dict(self) -> dict[str, np.ndarray]:
