@@ -14,7 +14,7 @@ import zarr
 
 from dancestream.engine import store as st
 from dancestream.engine.graph import parse_graph
-from dancestream.engine.lock import LOCK_NAME, store_lock
+from dancestream.engine.lock import lock_path
 from dancestream.engine.registry import available, create, load
 from dancestream.engine.runner import make_plan, run_graph
 from dancestream.errors import GraphError, StoreError
@@ -59,7 +59,7 @@ def test_rerun_recomputes_nothing(store):
     rep = run_graph(store, graph())
     assert rep.stage_frames == {}
     assert all(s["todo"] == 0 for s in rep.plan.summary())
-    assert {p: p.stat().st_mtime_ns for p in store.rglob("*") if p.is_file() and p.name != LOCK_NAME} == stamp
+    assert {p: p.stat().st_mtime_ns for p in store.rglob("*") if p.is_file()} == stamp
 
 
 def test_resume_after_lost_frames_equals_uninterrupted(store, tmp_path):
@@ -134,6 +134,17 @@ def test_lock_refuses_a_second_writer_and_a_killed_one_does_not_stick(store):
     finally:
         p.kill()
         p.wait()
-    assert (store / LOCK_NAME).exists()  # SIGKILL left it behind ...
+    assert lock_path(store).exists()  # SIGKILL left it behind ...
     run_graph(store, graph())  # ... and it is taken over as stale
-    assert not (store / LOCK_NAME).exists()
+    assert not lock_path(store).exists()
+
+
+def test_plain_open_datatree_sees_every_group_without_warnings(store):
+    import warnings
+
+    run_graph(store, graph())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        tree = xr.open_datatree(store, engine="zarr")
+    assert {"frames", "tmask", "tcount", "tmodel"} <= set(tree.children)
+    assert tree["tcount"].ds["done"].values.all()

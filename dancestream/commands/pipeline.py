@@ -122,7 +122,7 @@ def status(store: Path, graph_path: Path | None) -> None:
     root = st.open_root(store)
     n = int(root.attrs["n_frames"])
     click.echo(f"{store}: take {root.attrs.get('take')}, {n} frames, {len(root.attrs.get('cameras', []))} cameras")
-    h = holder(Path(store)) if Path(store).exists() else None
+    h = holder(store) if "://" not in str(store) else None
     if h:
         click.echo(f"  being written by pid {h.get('pid')} on {h.get('host')} since {h.get('started')}")
     for g in sorted(root.group_keys()):

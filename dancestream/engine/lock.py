@@ -17,7 +17,7 @@ from typing import Iterator
 
 from dancestream.errors import StoreError
 
-LOCK_NAME = ".dancestream.lock"
+LOCK_SUFFIX = ".lock"
 HEARTBEAT = 5.0
 STALE_AFTER = 60.0
 
@@ -36,9 +36,15 @@ def _alive(pid: int) -> bool:
         return True
 
 
-def holder(store: Path) -> dict | None:
+def lock_path(store: str | Path) -> Path:
+    """The lock file beside the store folder (inside it, zarr would take it for a node)."""
+    p = Path(str(store).removeprefix("file://").rstrip("/"))
+    return p.with_name(p.name + LOCK_SUFFIX)
+
+
+def holder(store: str | Path) -> dict | None:
     """The live lock's content, or None when the store is free (or the lock is stale)."""
-    path = Path(store) / LOCK_NAME
+    path = lock_path(store)
     try:
         info = json.loads(path.read_text())
         age = time.time() - path.stat().st_mtime
@@ -58,16 +64,16 @@ def store_lock(store: str | Path, command: str = "") -> Iterator[None]:
     if "://" in str(store) and not str(store).startswith("file://"):
         yield
         return
-    path = Path(str(store).removeprefix("file://")) / LOCK_NAME
+    path = lock_path(store)
     info = {"host": socket.gethostname(), "pid": os.getpid(), "started": time.strftime("%Y-%m-%d %H:%M:%S"), "command": command}
     for _ in range(3):
         try:
             fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
         except FileExistsError:
-            h = holder(path.parent)
+            h = holder(store)
             if h is not None:
                 raise StoreError(
-                    f"{path.parent}: in use by another run (pid {h.get('pid')} on {h.get('host')}, since {h.get('started')}: {h.get('command')})"
+                    f"{store}: in use by another run (pid {h.get('pid')} on {h.get('host')}, since {h.get('started')}: {h.get('command')})"
                 ) from None
             try:  # stale: a killed run left it
                 path.unlink()
@@ -78,7 +84,7 @@ def store_lock(store: str | Path, command: str = "") -> Iterator[None]:
             json.dump(info, f)
         break
     else:  # pragma: no cover - a race lost three times
-        raise StoreError(f"{path.parent}: could not take the store lock")
+        raise StoreError(f"{store}: could not take the store lock")
     stop = threading.Event()
 
     def beat() -> None:

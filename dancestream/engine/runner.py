@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
 
 import numpy as np
-import zarr
 
 from dancestream.engine import store as st
 from dancestream.engine.graph import Graph
@@ -165,6 +164,8 @@ def make_plan(store: Any, graph: Graph, recompute: Iterable[str] = (), write: bo
             else:
                 todo = np.flatnonzero(~ok)
         plans.append(StagePlan(stage, fp, groups, todo, recreate and (want or bool(stale))))
+    if write and any(p.recreated or len(p.todo) == ctx.n_frames for p in plans):
+        st.consolidate(store)
     return Plan(store, ctx, plans, graph.block)
 
 
@@ -190,7 +191,7 @@ def _check_outputs(stage: Stage, out: dict, declared: Iterable[str], frame: int)
 
 def frame_block(store: str, stages: list[Stage], statics: list[Any], frames: list[int], todo: dict[str, set[int]], ctx: Context) -> dict:
     """Run the frame stages over ``frames``; returns per-stage seconds and frame counts."""
-    root = zarr.open_group(store, mode="r+")
+    root = st.open_group(store, mode="r+")
     secs: dict[str, float] = defaultdict(float)
     count: dict[str, int] = defaultdict(int)
     declared = {s.name: list(s.outputs(ctx)) for s in stages}
@@ -220,7 +221,7 @@ def frame_block(store: str, stages: list[Stage], statics: list[Any], frames: lis
 
 def fold_block(store: str, stage: FoldStage, static: Any, frames: list[int], ctx: Context, *deps: Any) -> dict:
     """Run a fold stage over consecutive ``frames`` (after the previous block finished)."""
-    root = zarr.open_group(store, mode="r+")
+    root = st.open_group(store, mode="r+")
     outs = list(stage.outputs(ctx))
     statics = list(stage.static_outputs(ctx))
     model: dict[str, np.ndarray] | None = None

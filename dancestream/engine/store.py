@@ -33,10 +33,24 @@ def store_path(store: Any) -> Any:
     return str(store) if hasattr(store, "__fspath__") else store
 
 
+def open_group(store: Any, mode: str = "r") -> zarr.Group:
+    """The root group, always from the real metadata (never a possibly stale consolidated copy)."""
+    return zarr.open_group(store_path(store), mode=mode, use_consolidated=False)
+
+
+def consolidate(store: Any) -> None:
+    """Refresh the consolidated metadata, so plain ``xr.open_datatree(store)`` opens it fast."""
+    import warnings
+
+    with warnings.catch_warnings():  # "consolidated metadata is not part of the v3 spec (yet)"
+        warnings.simplefilter("ignore", category=UserWarning)
+        zarr.consolidate_metadata(store_path(store))
+
+
 def open_root(store: Any, mode: str = "r") -> zarr.Group:
     """Open the store's root group; one-line :class:`StoreError` when it is not a store."""
     try:
-        root = zarr.open_group(store_path(store), mode=mode)
+        root = open_group(store, mode=mode)
     except (FileNotFoundError, zarr.errors.GroupNotFoundError, KeyError, ValueError) as e:
         raise StoreError(f"{store}: not a dancestream store ({type(e).__name__})") from None
     if root.attrs.get("format") != FORMAT:

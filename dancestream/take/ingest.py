@@ -98,7 +98,8 @@ def _write(take: Take, path: Path, fp: str, progress: Callable[[int, int], None]
     ds.to_zarr(str(path), group="frames", mode="w", compute=False, encoding=enc, consolidated=False)
     # numpy-backed variables (background, calibration, coordinates) are written by to_zarr
     # eagerly; only the dask-backed image template is left to fill frame by frame.
-    g = zarr.open_group(str(path), mode="r+")
+    st.consolidate(path)
+    g = st.open_group(path, mode="r+")
     readers = [take.frames(n) for n in take.names]
     image = g["frames/image"]
     for f in range(take.n_frames):
