@@ -25,7 +25,13 @@ class BodyModel:
     rest_angle : (11, 3) frame-0 joint angles (rotation vectors relative to the parent).
     shape_centroid, shape_axes, shape_variance : (11, 3), (11, 3, 3), (11, 3) eq. (2), local frame.
     volume_ratio : (11,) share of the frame-0 labelled volume.
-    section : (11, 7) capsule sections (see :mod:`dancestream.model.shape`).
+    section : (11, 11) capsule sections for labelling (see :mod:`dancestream.model.shape`).
+    core : (11, 11) sections of the parts' cores (without loose garments) for the pose fit.
+    core_weight : (11,) voxels each core explains at frame 0 (to tell a lost part).
+    extra_core, extra_axes, extra_offset : (11, 11), (11, 3, 3), (11, 3) a second core fixed
+        in the part's frame (the feet of the shins; NaN rows for parts without one).
+    foot_anchor : (11, 3) centroid of the shin's voxels near the floor, in the shin frame (NaN
+        for other parts); slab_top : (11,) height below which they were taken.
     skin_offset : (11, 3) skin-anchor centroid in its part's frame (NaN for parts without one).
     skin_size : (11,) voxels in the anchor's skin region at frame 0 (0 without one).
     skin_colour : (11, 3) mean RGB of the anchor's skin region at frame 0.
@@ -39,6 +45,13 @@ class BodyModel:
     shape_variance: np.ndarray
     volume_ratio: np.ndarray
     section: np.ndarray
+    core: np.ndarray
+    core_weight: np.ndarray
+    extra_core: np.ndarray
+    extra_axes: np.ndarray
+    extra_offset: np.ndarray
+    foot_anchor: np.ndarray
+    slab_top: np.ndarray
     skin_offset: np.ndarray
     skin_size: np.ndarray
     skin_colour: np.ndarray
@@ -63,6 +76,13 @@ class BodyModel:
             "shape_variance": (("part", "xyz"), {}),
             "volume_ratio": (("part",), {}),
             "section": (("part", "section"), {"section": shp.N_SECTION}),
+            "core": (("part", "section"), {"section": shp.N_SECTION}),
+            "core_weight": (("part",), {}),
+            "extra_core": (("part", "section"), {"section": shp.N_SECTION}),
+            "extra_axes": (("part", "xyz", "xyz2"), {"xyz2": 3}),
+            "extra_offset": (("part", "xyz"), {}),
+            "foot_anchor": (("part", "xyz"), {}),
+            "slab_top": (("part",), {}),
             "skin_offset": (("part", "xyz"), {}),
             "skin_size": (("part",), {}),
             "skin_colour": (("part", "channel"), {}),
@@ -108,7 +128,7 @@ def model_from_labels(
             sec[i] = shp.fit_section((pts - o[i]) @ W[i], L[i], *shp.EXTEND[i])
         else:
             g[i] = np.array([L[i] / 2, 0, 0])
-            sec[i] = np.array([0, L[i], 0, 0, 0.03, 0.03, 0.03])
+            sec[i] = np.array([0, L[i], 0, 0, 0.03, 0.03, 0.03, 0, 0, 0, 0.03])
     model = BodyModel(
         joint_offset=J,
         bone_length=L,
@@ -118,6 +138,13 @@ def model_from_labels(
         shape_variance=V,
         volume_ratio=vol / max(vol.sum(), 1.0),
         section=sec,
+        core=sec.copy(),
+        core_weight=vol.copy(),
+        extra_core=np.full((P, shp.N_SECTION), np.nan),
+        extra_axes=np.tile(np.eye(3), (P, 1, 1)),
+        extra_offset=np.zeros((P, 3)),
+        foot_anchor=np.full((P, 3), np.nan),
+        slab_top=np.full(P, np.nan),
         skin_offset=np.full((P, 3), np.nan),
         skin_size=np.zeros(P),
         skin_colour=np.zeros((P, 3)),

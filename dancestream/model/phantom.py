@@ -60,3 +60,76 @@ def capsule_volume(grid, joints: np.ndarray, radius: dict[str, float] | None = N
     out = np.zeros(grid.shape, dtype=np.uint8)
     out[ii[:, 0], ii[:, 1], ii[:, 2]] = lab
     return out
+
+
+SKIN_RGB = (224, 172, 140)
+CLOTH_RGB = (50, 70, 170)
+
+
+def hand_extension(joints: np.ndarray, length: float = 0.08) -> np.ndarray:
+    """Joints with the wrists moved ``length`` further along the forearms (the hand's capsule)."""
+    j = np.array(joints, dtype=np.float64)
+    for e, w in (("r_elbow", "r_wrist"), ("l_elbow", "l_wrist")):
+        a, b = j[JOINTS.index(e)], j[JOINTS.index(w)]
+        j[JOINTS.index(w)] = b + length * (b - a) / np.linalg.norm(b - a)
+    return j
+
+
+def phantom_frame(grid, joints: np.ndarray, dilate: int = 2) -> dict[str, np.ndarray]:
+    """One frame of a capsule body: true labels, a hull (truth dilated by ``dilate`` voxels),
+    surface voxels and flat colours (skin on the face and hands, cloth elsewhere)."""
+    from scipy import ndimage
+
+    truth = capsule_volume(grid, hand_extension(joints))
+    occ = truth > 0
+    if dilate:
+        occ = ndimage.binary_dilation(occ, iterations=dilate)
+    surface = occ & ~ndimage.binary_erosion(occ)
+    ii = np.argwhere(surface)
+    pts = grid.centres(ii)
+    near = capsule_labels(pts, hand_extension(joints), {k: v + (dilate + 1) * grid.voxel for k, v in RADIUS.items()})
+    rgb = np.zeros(grid.shape + (3,), dtype=np.uint8)
+    col = np.tile(np.array(CLOTH_RGB, dtype=np.uint8), (len(ii), 1))
+    # face: front half of the head; hands: beyond the wrist
+    ht, nk = joints[JOINTS.index("head_top")], joints[JOINTS.index("neck")]
+    lat = joints[JOINTS.index("l_shoulder")] - joints[JOINTS.index("r_shoulder")]
+    fwd = np.cross(lat, ht - nk)
+    fwd /= np.linalg.norm(fwd)
+    face = (near == PARTS.index("Head") + 1) & (((pts - 0.5 * (ht + nk)) @ fwd) > 0.01)
+    col[face] = SKIN_RGB
+    for e, w, p in (("r_elbow", "r_wrist", "R-ForeArm"), ("l_elbow", "l_wrist", "L-ForeArm")):
+        a, b = joints[JOINTS.index(e)], joints[JOINTS.index(w)]
+        u = (b - a) / np.linalg.norm(b - a)
+        hand = (near == PARTS.index(p) + 1) & (((pts - b) @ u) > 0.0)
+        col[hand] = SKIN_RGB
+    rgb[ii[:, 0], ii[:, 1], ii[:, 2]] = col
+    return {"hull/occupancy": occ, "colour/rgb": rgb, "colour/surface": surface, "truth": truth}
+
+
+def phantom_motion(n_frames: int, seed: int = 0, fps: float = 30.0, amplitude: float = 1.0) -> np.ndarray:
+    """Joints ``(T, 16, 3)`` of a capsule body moving smoothly from a T-pose (arms, legs, twist, walk)."""
+    from dancestream.model import kinematics as kin
+
+    rng = np.random.default_rng(seed)
+    j0 = tpose_joints(yaw=float(rng.uniform(-np.pi, np.pi)))
+    W, o = kin.frames_from_joints(j0)
+    r0, J = kin.pose_from_frames(W, o)
+    L = kin.bone_lengths(j0)
+    amp = {"Head": 0.2, "Body": 0.25, "R-UpperArm": 0.9, "R-ForeArm": 0.9, "L-UpperArm": 0.9, "L-ForeArm": 0.9,
+           "Waist": 0.15, "R-Thigh": 0.5, "R-Shin": 0.6, "L-Thigh": 0.5, "L-Shin": 0.6}
+    freq = rng.uniform(0.2, 0.5, size=(len(PARTS), 3))
+    phase = rng.uniform(0, 2 * np.pi, size=(len(PARTS), 3))
+    t = np.arange(n_frames) / fps
+    out = np.zeros((n_frames, len(JOINTS), 3))
+    vel = rng.normal(size=2) * 0.1
+    for f in range(n_frames):
+        ang = r0.copy()
+        for i, p in enumerate(PARTS):
+            d = amplitude * amp[p] * np.sin(2 * np.pi * freq[i] * t[f] + phase[i]) - amplitude * amp[p] * np.sin(phase[i])
+            if p in ("R-Shin", "L-Shin", "R-ForeArm", "L-ForeArm"):
+                d = d * np.array([0.2, 0.2, 1.0])
+            ang[i] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(r0[i]) @ kin.rotvec_to_matrix(d))
+        root = o[0] + np.array([vel[0] * t[f], vel[1] * t[f], 0.0])
+        out[f] = kin.pose_joints(ang, root, J, L)
+        out[f, :, 2] -= min(out[f, :, 2].min() - 0.06, 0.0)  # keep the feet above the floor
+    return out

@@ -5,15 +5,29 @@ A part's *shape* is the spatial distribution of its voxels: centroid ``g``, axis
 world: ``g_W = o + W g``, ``R(tau_W) = W T`` and ``K = R(tau_W) diag(V) R(tau_W)^T``.
 
 A part's *section* is a capsule-like description in its local frame used to label voxels:
-along-bone extent ``[a, b]``, cross-section centre ``(cy, cz)`` and radii ``(ry, rz)``, end radius
-``re``. The normalised distance of a point is 1 on the part's nominal surface.
+along-bone extent ``[a, b]``, cross-section centre ``(cy + ty x, cz + tz x)`` (a line that may
+tilt from the bone), cross-section axes turned by ``phi`` about x, radii ``(ry, rz)`` on them and
+end radii ``re`` (start) and ``rb`` (end) for the overshoot beyond ``[a, b]``. The normalised distance of a
+point is 1 on the part's nominal surface.
 """
 from __future__ import annotations
 
 import numpy as np
 
-#: Section parameters per part: a, b, cy, cz, ry, rz, re.
-N_SECTION = 7
+#: Section parameters per part: a, b, cy, cz, ry, rz, re, ty, tz, phi, rb.
+N_SECTION = 11
+
+
+def section_coords(q: np.ndarray, section: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Overshoot along the bone, normalised by the end radii, and the offsets ``(dy, dz)`` from
+    the section centre, on the section's cross-section axes (metres), of local points ``q``."""
+    a, b, cy, cz, ry, rz, re, ty, tz, phi, rb = section
+    c, s = np.cos(phi), np.sin(phi)
+    x = q[:, 0]
+    over = np.maximum(a - x, 0.0) / re + np.maximum(x - b, 0.0) / rb
+    dy = c * q[:, 1] + s * q[:, 2] - cy - ty * x
+    dz = -s * q[:, 1] + c * q[:, 2] - cz - tz * x
+    return over, dy, dz
 
 from dancestream.model.kinematics import PARENT_INDEX as _PI  # noqa: E402
 
@@ -73,25 +87,37 @@ def inside_ellipsoid(points: np.ndarray, g_w: np.ndarray, R_w: np.ndarray, varia
 def section_distance(points: np.ndarray, W: np.ndarray, o: np.ndarray, section: np.ndarray) -> np.ndarray:
     """Normalised capsule distance of points ``(N, 3)`` to one part (1 = nominal surface)."""
     q = (np.asarray(points) - o) @ W
-    a, b, cy, cz, ry, rz, re = section
-    over = np.maximum(a - q[:, 0], 0.0) + np.maximum(q[:, 0] - b, 0.0)
-    dy = (q[:, 1] - cy) / ry
-    dz = (q[:, 2] - cz) / rz
-    return np.sqrt(dy * dy + dz * dz + (over / re) ** 2)
+    over, dy, dz = section_coords(q, section)
+    ry, rz = section[4], section[5]
+    dy, dz = dy / ry, dz / rz
+    return np.sqrt(dy * dy + dz * dz + over**2)
 
 
-def fit_section(q: np.ndarray, length: float, extend_start: bool = False, extend_end: bool = False) -> np.ndarray:
+def section_key(points: np.ndarray, W: np.ndarray, o: np.ndarray, section: np.ndarray) -> np.ndarray:
+    """Labelling key of points for one part (smaller wins), as a person would label a body:
+    parts whose section contains the point come first, then parts whose bone the point projects
+    onto, then the distance to the bone (metres)."""
+    q = (np.asarray(points) - o) @ W
+    over, dy, dz = section_coords(q, section)
+    ry, rz = section[4], section[5]
+    dn = (dy / ry) ** 2 + (dz / rz) ** 2 + over**2
+    return 10.0 * (dn > 1.0) + 1.0 * (over > 0) + np.sqrt(dy * dy + dz * dz)
+
+
+def fit_section(
+    q: np.ndarray, length: float, extend_start: bool = False, extend_end: bool = False, pct: float = 98.0
+) -> np.ndarray:
     """Section parameters from a part's voxels ``q`` in its local frame ``(N, 3)``.
 
     The extent is the bone ``[0, length]``, stretched to the voxels' 1st/99th percentile at the
-    start (root part) or the end (leaf parts: hands and feet) when asked.
+    start (root part) or the end (leaf parts: hands and feet) when asked; the radii are the
+    ``pct`` percentile of the voxels' distance from the section centre on each axis.
     """
     a, b = np.percentile(q[:, 0], [1.0, 99.0])
     a = min(a, 0.0) if extend_start else 0.0
     b = max(b, length) if extend_end else length
     cy, cz = np.median(q[:, 1]), np.median(q[:, 2])
-    # a uniformly filled ellipse of radii r has E[y^2] = r^2 / 4
-    ry = max(2.0 * np.sqrt(np.mean((q[:, 1] - cy) ** 2)), 0.02)
-    rz = max(2.0 * np.sqrt(np.mean((q[:, 2] - cz) ** 2)), 0.02)
+    ry = max(np.percentile(np.abs(q[:, 1] - cy), pct), 0.02)
+    rz = max(np.percentile(np.abs(q[:, 2] - cz), pct), 0.02)
     re = 0.5 * (ry + rz)
-    return np.array([a, b, cy, cz, ry, rz, re])
+    return np.array([a, b, cy, cz, ry, rz, re, 0.0, 0.0, 0.0, re])

@@ -10,7 +10,7 @@
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -19,6 +19,9 @@ from dancestream.model import shape as shp
 from dancestream.model.body import ANCHOR_PART, BodyModel
 
 P = 11
+_TORSO = (1, 6)  # Body (neck joint), Waist (spine joint)
+_HINGE = (3, 5, 8, 10)  # ForeArms (elbows) and Shins (knees) bend about the parent's local y
+_OFF_HINGE = np.diag([1.0, 0.0, 1.0])
 
 
 # --------------------------------------------------------------------------------------- published
@@ -83,15 +86,20 @@ def fit_published(
 class FitParams:
     """Weights of the articulated fit (all dimensionless except where noted)."""
 
-    n_iter: int = 6
-    cauchy: float = 1.2  # robust scale of the normalised capsule distance
-    cutoff: float = 3.0  # voxels further than this (normalised) from every part are ignored
+    n_iter: int = 5
+    cutoff: float = 1.4  # Tukey cut-off of the normalised core distance (last iterations)
+    cutoff_start: float = 2.5  # cut-off of the first iteration (wider capture), shrinking
     prior: float = 0.02  # per-joint rotation prior, as a share of the data weight (per rad^2)
     twist_prior: float = 0.2  # extra prior on rotation about the bone axis
     root_prior: float = 0.02  # prior on root translation (per 10 cm)
     anchor_sigma: float = 0.03  # metres
     anchor_weight: float = 0.05  # share of the data weight per anchor
     max_step: float = 0.35  # radians per iteration and joint
+    rest_torso: float = 0.05  # spring of the neck and spine joints toward the frame-0 pose
+    rest_limb: float = 0.0005  # the same for the limbs (only lifts degeneracies)
+    hinge: float = 0.05  # knees and elbows: penalise rotation off the parent's local y axis
+    foot_sigma: float = 0.04  # metres: the feet seen below loose clothes (foot anchors)
+    foot_weight: float = 0.03
 
 
 def coarse_points(idx: np.ndarray, pts: np.ndarray, factor: int = 3) -> tuple[np.ndarray, np.ndarray]:
@@ -104,20 +112,32 @@ def coarse_points(idx: np.ndarray, pts: np.ndarray, factor: int = 3) -> tuple[np
     return c, cnt
 
 
-def _section_residuals(q: np.ndarray, sec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Residuals ``(N, 3)`` (x = overshoot, y, z) and their derivative ``(N, 3, 3)`` wrt ``q``."""
-    a, b, cy, cz, ry, rz, re = sec
+def _section_residuals(q: np.ndarray, sec: np.ndarray, start: bool = True, end: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals ``(N, 3)`` (x = overshoot, y, z) and their derivative ``(N, 3, 3)`` wrt ``q``.
+
+    The overshoot beyond the start / end of the section counts only where ``start`` / ``end``
+    (the extremities: head top, hands, feet); elsewhere the neighbouring part takes over."""
+    a, b, cy, cz, ry, rz, re, ty, tz, phi, rb = sec
     n = len(q)
+    over, dy, dz = shp.section_coords(q, sec)
+    c, s = np.cos(phi), np.sin(phi)
     e = np.zeros((n, 3))
     G = np.zeros((n, 3, 3))
-    lo, hi = q[:, 0] < a, q[:, 0] > b
-    e[:, 0] = np.where(lo, (a - q[:, 0]) / re, np.where(hi, (q[:, 0] - b) / re, 0.0))
-    G[:, 0, 0] = np.where(lo, -1.0 / re, np.where(hi, 1.0 / re, 0.0))
-    e[:, 1] = (q[:, 1] - cy) / ry
-    e[:, 2] = (q[:, 2] - cz) / rz
-    G[:, 1, 1] = 1.0 / ry
-    G[:, 2, 2] = 1.0 / rz
+    lo, hi = (q[:, 0] < a) & start, (q[:, 0] > b) & end
+    e[:, 0] = np.where(lo, (a - q[:, 0]) / re, np.where(hi, (q[:, 0] - b) / rb, 0.0))
+    G[:, 0, 0] = np.where(lo, -1.0 / re, np.where(hi, 1.0 / rb, 0.0))
+    e[:, 1] = dy / ry
+    e[:, 2] = dz / rz
+    G[:, 1] = np.array([-ty, c, s]) / ry
+    G[:, 2] = np.array([-tz, -s, c]) / rz
     return e, G
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of a (3,) vector with (3,) or (N, 3) vectors (without np.cross's overhead)."""
+    b = np.asarray(b)
+    x, y, z = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a[1] * z - a[2] * y, a[2] * x - a[0] * z, a[0] * y - a[1] * x], axis=-1)
 
 
 def apply_update(angles: np.ndarray, root: np.ndarray, W: np.ndarray, t: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -133,11 +153,89 @@ def apply_update(angles: np.ndarray, root: np.ndarray, W: np.ndarray, t: np.ndar
     return kin.matrix_to_rotvec(new), root + t
 
 
-def assign(pts: np.ndarray, W: np.ndarray, o: np.ndarray, section: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Part index ``(N,)`` (0-based) of the nearest section and the normalised distance."""
-    d = np.stack([shp.section_distance(pts, W[i], o[i], section[i]) for i in range(P)], axis=1)
-    a = np.argmin(d, axis=1)
-    return a, d[np.arange(len(pts)), a]
+def cores(model: BodyModel, W: np.ndarray, o: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list]:
+    """The sections the fit uses, in the world: one core per part plus the extra cores (feet)
+    fixed in their part's frame. Returns part index ``(S,)``, frames ``(S, 3, 3)``, origins
+    ``(S, 3)``, section parameters ``(S, N)`` and the free-end flags per section."""
+    parts, Ws, os_, secs, flags = list(range(P)), list(W), list(o), list(model.core), list(shp.EXTEND)
+    for p in range(P):
+        if np.isfinite(model.extra_core[p, 0]):
+            parts.append(p)
+            Ws.append(W[p] @ model.extra_axes[p])
+            os_.append(o[p] + W[p] @ model.extra_offset[p])
+            secs.append(model.extra_core[p])
+            flags.append((True, True))
+    return np.array(parts), np.array(Ws), np.array(os_), np.array(secs), flags
+
+
+def core_distances(pts: np.ndarray, Ws: np.ndarray, os_: np.ndarray, secs: np.ndarray) -> np.ndarray:
+    """Normalised capsule distance ``(N, S)`` of points to every section."""
+    return np.stack([shp.section_distance(pts, Ws[s], os_[s], secs[s]) for s in range(len(secs))], axis=1)
+
+
+def assign(pts: np.ndarray, W: np.ndarray, o: np.ndarray, model: BodyModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Part index ``(N,)`` (0-based) of the nearest core, the normalised distance, the core index."""
+    parts, Ws, os_, secs, _ = cores(model, W, o)
+    d = core_distances(pts, Ws, os_, secs)
+    s = np.argmin(d, axis=1)
+    return parts[s], d[np.arange(len(pts)), s], s
+
+
+def calibrate_sections(
+    model: BodyModel, pts: np.ndarray, weight: np.ndarray, angles: np.ndarray, root: np.ndarray,
+    params: FitParams = FitParams(), n_iter: int = 10,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Core centres, tilts and cross-section axes that make the frame-0 pose a fixed point of
+    the fit; returns the new ``core`` and ``extra_core``.
+
+    The fit pulls each core onto the robustly weighted points assigned to it; at frame 0 the
+    weighted centre line (not the median of the labelled voxels) must sit on the section, and
+    its cross-section axes on the points' principal axes, or the fit drifts from the first frame
+    on (garments hang asymmetrically around the bones)."""
+    m = replace(model, core=model.core.copy(), extra_core=model.extra_core.copy())
+    W, o = m.frames(angles, root)
+    for _ in range(n_iter):
+        parts, Ws, os_, secs, flags = cores(m, W, o)
+        d = core_distances(pts, Ws, os_, secs)
+        sidx = np.argmin(d, axis=1)
+        dist = d[np.arange(len(pts)), sidx]
+        keep = dist < params.cutoff
+        extra = 0
+        for k in range(len(secs)):
+            sec = secs[k].copy()
+            sel = np.flatnonzero(keep & (sidx == k))
+            if len(sel) >= 4:
+                q = (pts[sel] - os_[k]) @ Ws[k]
+                w = weight[sel] * np.clip(1.0 - (dist[sel] / params.cutoff) ** 2, 0.0, None) ** 2
+                # cross-section axes along the principal axes of the weighted (y, z) spread
+                yz = q[:, 1:] - np.average(q[:, 1:], axis=0, weights=w)
+                C = (yz * w[:, None]).T @ yz
+                phi = 0.5 * np.arctan2(2 * C[0, 1], C[0, 0] - C[1, 1])
+                if abs(phi) > np.pi / 4:  # keep y' nearest y (the radii belong to the axes)
+                    phi -= np.sign(phi) * np.pi / 2
+                cs, sn = np.cos(phi), np.sin(phi)
+                yr = cs * q[:, 1] + sn * q[:, 2]
+                zr = -sn * q[:, 1] + cs * q[:, 2]
+                # weighted line fit of the section centre along the bone: c(x) = c + t x
+                X = np.stack([np.ones(len(q)), q[:, 0]], axis=1)
+                A = X.T @ (X * w[:, None]) + 1e-9 * np.eye(2)
+                cy, ty = np.linalg.solve(A, X.T @ (w * yr))
+                cz, tz = np.linalg.solve(A, X.T @ (w * zr))
+                ty, tz = np.clip(ty, -0.6, 0.6), np.clip(tz, -0.6, 0.6)
+                sec[[2, 3, 7, 8, 9]] = cy, cz, ty, tz, phi
+                # extremities: no point beyond the section's free ends at frame 0
+                if flags[k][0]:
+                    sec[0] = min(sec[0], q[:, 0].min())
+                if flags[k][1]:
+                    sec[1] = max(sec[1], q[:, 0].max())
+            if k < P:
+                m.core[k] = sec
+            else:
+                while not np.isfinite(model.extra_core[extra, 0]):
+                    extra += 1
+                m.extra_core[extra] = sec
+                extra += 1
+    return m.core, m.extra_core
 
 
 def fit_articulated(
@@ -149,6 +247,7 @@ def fit_articulated(
     anchors: np.ndarray | None = None,
     params: FitParams = FitParams(),
     active: np.ndarray | None = None,
+    feet: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Articulated Gauss-Newton fit of the model to (coarse) hull points.
 
@@ -158,6 +257,8 @@ def fit_articulated(
     angles, root : previous pose (also the prior).
     anchors : (3, 3) observed skin-anchor centroids (NaN rows when not found).
     active : (11,) bool, parts whose joint may move (default all).
+    feet : (11, 3) observed centroids of the feet near the floor (NaN rows elsewhere), matched to
+        ``model.foot_anchor`` points fixed in the shins' frames.
 
     Returns
     -------
@@ -167,36 +268,60 @@ def fit_articulated(
     rt = np.asarray(root, dtype=np.float64).copy()
     acc = np.zeros((P, 3))  # accumulated joint increments since the prior
     acc_t = np.zeros(3)
-    sec = model.section
-    wtot = float(weight.sum())
+    # priors and anchors scale with the data the body's cores explained at frame 0 (not with
+    # the current hull, which loose garments inflate)
+    wtot = float(model.core_weight.sum()) if np.sum(model.core_weight) > 0 else float(weight.sum())
     act = np.ones(P, dtype=bool) if active is None else np.asarray(active, dtype=bool)
     colmask = np.concatenate([[act[0]] * 3, np.repeat(act, 3)])
-    for _ in range(params.n_iter):
+    for it in range(params.n_iter):
         W, o = model.frames(ang, rt)
-        part, dist = assign(pts, W, o, sec)
-        keep = dist < params.cutoff
+        parts, Ws, os_, secs, flags = cores(model, W, o)
+        d = core_distances(pts, Ws, os_, secs)
+        sidx = np.argmin(d, axis=1)
+        dist = d[np.arange(len(pts)), sidx]
+        frac = min(1.0, it / max(params.n_iter - 2, 1))
+        cut = params.cutoff_start + (params.cutoff - params.cutoff_start) * frac
+        keep = dist < cut
         H = np.zeros((3 + 3 * P, 3 + 3 * P))
         g = np.zeros(3 + 3 * P)
-        for i in range(P):
-            sel = np.flatnonzero(keep & (part == i))
+        for k in range(len(secs)):
+            sel = np.flatnonzero(keep & (sidx == k))
             if len(sel) == 0:
                 continue
+            i, Wk, ok = parts[k], Ws[k], os_[k]
             p = pts[sel]
-            q = (p - o[i]) @ W[i]
-            e, G = _section_residuals(q, sec[i])
-            w = weight[sel] / (1.0 + (dist[sel] / params.cauchy) ** 2)
-            # dq/dt = -W^T ; dq_k/d delta_a = W[:, k] x (p - o_a)
-            GW = np.einsum("nkl,ml->nkm", G, W[i])  # (n, 3, 3): rows of G W^T
+            v = p - ok
+            q = v @ Wk
+            e, G = _section_residuals(q, secs[k], *flags[k])
+            w = weight[sel] * np.clip(1.0 - (dist[sel] / cut) ** 2, 0.0, None) ** 2
+            n = len(sel)
             chain = kin.CHAIN[i]
-            J = np.zeros((len(sel), 3, 3 + 3 * P))
-            J[:, :, 0:3] = -GW
-            for a in chain:
-                v = p - o[a]
-                J[:, :, 3 + 3 * a : 6 + 3 * a] = np.cross(GW, v[:, None, :])
-            Jw = J * w[:, None, None]
-            H += np.einsum("nki,nkj->ij", Jw, J)
-            g += np.einsum("nki,nk->i", Jw, e)
-        # skin anchors: point x = o_i + W_i s should sit on the observed centroid
+            cols = np.concatenate([np.arange(3)] + [np.arange(3 + 3 * a, 6 + 3 * a) for a in chain])
+            # residual row r depends on q through u_r = W G_r: d e_r/dt = -u_r and
+            # d e_r/d delta_a = u_r x (p - o_a) = u_r x v + u_r x (o_i - o_a)
+            J = np.zeros((n, 3, len(cols)))
+            for r in range(3):
+                if r == 0:
+                    g0 = G[:, 0, 0]
+                    if not np.any(g0):
+                        continue
+                    u = Wk[:, 0]
+                    J[:, 0, 0:3] = -g0[:, None] * u
+                    cu = _cross(u, v)
+                    for c, a in enumerate(chain):
+                        J[:, 0, 3 + 3 * c : 6 + 3 * c] = g0[:, None] * (cu + _cross(u, ok - o[a]))
+                else:
+                    u = Wk @ G[0, r]
+                    J[:, r, 0:3] = -u
+                    cu = _cross(u, v)
+                    for c, a in enumerate(chain):
+                        J[:, r, 3 + 3 * c : 6 + 3 * c] = cu + _cross(u, ok - o[a])
+            Jr = J.reshape(3 * n, -1)
+            Jw = Jr * np.repeat(w, 3)[:, None]
+            H[np.ix_(cols, cols)] += Jw.T @ Jr
+            g[cols] += Jw.T @ e.reshape(-1)
+        # skin anchors. Face: a point fixed on the head sits on the observed centroid. Hands: the
+        # hand bends at the wrist, so only the wrist's distance to the hand centroid is kept.
         if anchors is not None:
             wa = params.anchor_weight * wtot / params.anchor_sigma**2
             for k, i in enumerate(ANCHOR_PART):
@@ -204,13 +329,40 @@ def fit_articulated(
                 s = model.skin_offset[i]
                 if not (np.all(np.isfinite(obs)) and np.all(np.isfinite(s))):
                     continue
-                x = o[i] + W[i] @ s
+                wrist = kin.PARENT_INDEX[i] >= 0 and i not in set(kin.PARENT_INDEX.tolist())
+                if wrist:
+                    end = np.array([model.bone_length[i], 0.0, 0.0])
+                    x = o[i] + W[i] @ end
+                    d0 = float(np.linalg.norm(s - end))
+                else:
+                    x = o[i] + W[i] @ s
                 Ja = np.zeros((3, 3 + 3 * P))
                 Ja[:, 0:3] = np.eye(3)
                 for a in kin.CHAIN[i]:
                     Ja[:, 3 + 3 * a : 6 + 3 * a] = -kin.skew(x - o[a])
-                H += wa * Ja.T @ Ja
-                g += wa * Ja.T @ (x - obs)
+                if wrist:
+                    dv = x - obs
+                    dn = max(float(np.linalg.norm(dv)), 1e-6)
+                    u = dv / dn
+                    Jd = u @ Ja
+                    H += wa * np.outer(Jd, Jd)
+                    g += wa * Jd * (dn - d0)
+                else:
+                    H += wa * Ja.T @ Ja
+                    g += wa * Ja.T @ (x - obs)
+        if feet is not None:
+            wf = params.foot_weight * wtot / params.foot_sigma**2
+            for i in range(P):
+                s_ = model.foot_anchor[i]
+                if not (np.all(np.isfinite(feet[i])) and np.all(np.isfinite(s_))):
+                    continue
+                x = o[i] + W[i] @ s_
+                Ja = np.zeros((3, 3 + 3 * P))
+                Ja[:, 0:3] = np.eye(3)
+                for a in kin.CHAIN[i]:
+                    Ja[:, 3 + 3 * a : 6 + 3 * a] = -kin.skew(x - o[a])
+                H += wf * Ja.T @ Ja
+                g += wf * Ja.T @ (x - feet[i])
         # priors: stay near the previous pose; twist about the bone costs more
         lam = params.prior * wtot
         for a in range(P):
@@ -219,6 +371,20 @@ def fit_articulated(
             Pa = lam * (np.eye(3) + params.twist_prior / params.prior * np.outer(xa, xa))
             H[sl, sl] += Pa
             g[sl] += Pa @ acc[a]
+        # joint springs toward the frame-0 (rest) relative pose: keep neck, spine plausible
+        Rrel = kin.rotvec_to_matrix(ang)
+        Rrest = kin.rotvec_to_matrix(model.rest_angle)
+        dev = kin.matrix_to_rotvec(np.einsum("pij,pkj->pik", Rrel, Rrest))
+        for a in range(1, P):
+            lr = (params.rest_torso if a in _TORSO else params.rest_limb) * wtot
+            sl = slice(3 + 3 * a, 6 + 3 * a)
+            H[sl, sl] += lr * np.eye(3)
+            g[sl] += lr * (W[kin.PARENT_INDEX[a]] @ dev[a])
+            if a in _HINGE and params.hinge > 0:
+                Wp = W[kin.PARENT_INDEX[a]]
+                lh = params.hinge * wtot
+                H[sl, sl] += lh * Wp @ _OFF_HINGE @ Wp.T
+                g[sl] += lh * Wp @ (_OFF_HINGE @ dev[a])
         lt = params.root_prior * wtot / 0.01
         H[0:3, 0:3] += lt * np.eye(3)
         g[0:3] += lt * acc_t
@@ -233,5 +399,155 @@ def fit_articulated(
         acc += delta
         acc_t += t
     W, o = model.frames(ang, rt)
-    part, dist = assign(pts, W, o, sec)
+    part, dist, _ = assign(pts, W, o, model)
     return ang, rt, {"assign": part, "dist": dist}
+
+
+#: Limb chains (root part, child part) that can be lost and re-seeded.
+LIMBS: tuple[tuple[int, int], ...] = ((2, 3), (4, 5), (7, 8), (9, 10))
+
+
+def inlier_weight(part: np.ndarray, dist: np.ndarray, weight: np.ndarray, cutoff: float) -> np.ndarray:
+    """Weight ``(11,)`` of the points each part explains (normalised core distance < cutoff)."""
+    ok = dist < cutoff
+    return np.bincount(part[ok], weights=weight[ok], minlength=P)
+
+
+def _turn_towards(x: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """World rotation vector turning unit ``x`` onto unit ``d``."""
+    ax = np.cross(x, d)
+    s, c = np.linalg.norm(ax), float(np.clip(x @ d, -1.0, 1.0))
+    if s < 1e-9:
+        return np.zeros(3)
+    return ax / s * np.arctan2(s, c)
+
+
+def reseed_limbs(
+    model: BodyModel,
+    pts: np.ndarray,
+    weight: np.ndarray,
+    angles: np.ndarray,
+    root: np.ndarray,
+    info: dict,
+    anchors: np.ndarray | None,
+    params: FitParams = FitParams(),
+    lost_ratio: float = 0.5,
+    gain: float = 1.1,
+    feet: np.ndarray | None = None,
+    unexplained_ratio: float = 0.3,
+) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
+    """Detect limbs whose fit degraded and re-seed them.
+
+    A limb (upper arm + forearm, thigh + shin) is *lost* when one of its parts explains less
+    than ``lost_ratio`` of the point weight it explained at frame 0 (``model.core_weight``), when
+    hull points nobody explains within the child's reach of its joint weigh more than
+    ``unexplained_ratio`` of the child's frame-0 weight (a forearm stuck folded while the arm
+    unfolds), or when its hand is seen away from the model's wrist.
+    It is then re-seeded from the points nobody explains within its reach (the direction from
+    its joint to their centroid) and from the principal axis of the points currently assigned
+    to it (the paper found the PCA of a part's voxels robust), straightened, and re-fitted with
+    only that limb free. A candidate is kept when the limb explains ``gain`` times more weight.
+
+    Returns angles, root, info and a ``(11,)`` uint8 mask of the re-seeded parts.
+    """
+    ang, rt = angles.copy(), root.copy()
+    part, dist = info["assign"], info["dist"]
+    have = inlier_weight(part, dist, weight, params.cutoff)
+    ratio = have / np.maximum(model.core_weight, 1e-9)
+    out = np.zeros(P, dtype=np.uint8)
+    W, o = model.frames(ang, rt)
+    far = {}
+    if anchors is not None:  # a hand seen away from the model's wrist also tells a lost arm
+        for k, i in enumerate(ANCHOR_PART):
+            if np.all(np.isfinite(anchors[k])) and np.all(np.isfinite(model.skin_offset[i])):
+                wrist = o[i] + W[i][:, 0] * model.bone_length[i]
+                hand = np.linalg.norm(model.skin_offset[i] - np.array([model.bone_length[i], 0, 0]))
+                if np.linalg.norm(anchors[k] - wrist) > hand + 0.12:
+                    far[int(i)] = anchors[k]
+    for a, c in LIMBS:
+        W, o = model.frames(ang, rt)
+        joint, elbow = o[a], o[c]
+        reach = model.bone_length[a] + model.section[c, 1]
+        near = np.linalg.norm(pts - joint, axis=1) < reach
+        free = near & (dist > params.cutoff)
+        near_c = np.linalg.norm(pts - elbow, axis=1) < model.section[c, 1]
+        free_c = near_c & (dist > params.cutoff)
+        unexplained = weight[free_c].sum() > unexplained_ratio * model.core_weight[c]
+        if min(ratio[a], ratio[c]) >= lost_ratio and c not in far and not unexplained:
+            continue
+        cands = []  # (part to turn, direction, straighten the child)
+        if c in far:  # try the seen hand first; keep it unless it explains clearly less
+            cands.append((a, far[c] - joint, True))
+        if weight[free_c].sum() > 0:  # the child alone, toward what nobody explains near it
+            cands.append((c, np.average(pts[free_c], axis=0, weights=weight[free_c]) - elbow, False))
+        if weight[free].sum() > 0:
+            cands.append((a, np.average(pts[free], axis=0, weights=weight[free]) - joint, True))
+        mine = near & ((part == a) | (part == c))
+        if mine.sum() >= 4:
+            q = pts[mine] - np.average(pts[mine], axis=0, weights=weight[mine])
+            ev = np.linalg.eigh((q * weight[mine, None]).T @ q)[1][:, -1]
+            ctr = np.average(pts[mine], axis=0, weights=weight[mine]) - joint
+            cands.append((a, ev if ev @ ctr >= 0 else -ev, True))
+        best = ((have[a] + have[c]) * (0.9 / gain if c in far else 1.0), ang, rt, info)
+        active = np.zeros(P, dtype=bool)
+        active[[a, c]] = True
+        for turn, d, straight in cands:
+            nd = np.linalg.norm(d)
+            if nd < 1e-6:
+                continue
+            delta = np.zeros((P, 3))
+            delta[turn] = _turn_towards(W[turn][:, 0], d / nd)
+            a2, r2 = apply_update(ang, rt, W, np.zeros(3), delta)
+            if straight:
+                a2[c] = model.rest_angle[c]
+            a2, r2, inf2 = fit_articulated(model, pts, weight, a2, r2, anchors, params, active=active, feet=feet)
+            h2 = inlier_weight(inf2["assign"], inf2["dist"], weight, params.cutoff)
+            if h2[a] + h2[c] > gain * best[0]:
+                best = (h2[a] + h2[c], a2, r2, inf2)
+        if best[1] is not ang:
+            _, ang, rt, info = best
+            part, dist = info["assign"], info["dist"]
+            have = inlier_weight(part, dist, weight, params.cutoff)
+            out[[a, c]] = 1
+    return ang, rt, info, out
+
+
+def reseed_body(
+    model: BodyModel,
+    pts: np.ndarray,
+    weight: np.ndarray,
+    angles: np.ndarray,
+    root: np.ndarray,
+    info: dict,
+    anchors: np.ndarray | None,
+    params: FitParams = FitParams(),
+    feet: np.ndarray | None = None,
+    lost_ratio: float = 0.75,
+    n_yaw: int = 12,
+    gain: float = 1.1,
+) -> tuple[np.ndarray, np.ndarray, dict, bool]:
+    """Re-seed the whole body when its cores explain less than ``lost_ratio`` of the weight they
+    explained at frame 0: the pose is turned about the vertical through the pelvis by ``n_yaw``
+    angles (a spin the fit did not follow) and re-fitted; the best is kept when it explains
+    ``gain`` times more. Returns angles, root, info and whether the body was re-seeded."""
+    have = inlier_weight(info["assign"], info["dist"], weight, params.cutoff).sum()
+    if have >= lost_ratio * model.core_weight.sum():
+        return angles, root, info, False
+    W, o = model.frames(angles, root)
+    pelvis = o[6] + W[6][:, 0] * model.bone_length[6]
+    best = (gain * have, angles, root, info)
+    for k in range(1, n_yaw):
+        yaw = 2 * np.pi * k / n_yaw
+        delta = np.zeros((P, 3))
+        delta[0] = np.array([0.0, 0.0, yaw])
+        # turning the root about the pelvis: rotate about the head top, then shift back
+        Rz = kin.rotvec_to_matrix(delta[0])
+        a2, r2 = apply_update(angles, root, W, np.zeros(3), delta)
+        r2 = pelvis + Rz @ (root - pelvis)
+        a2, r2, inf2 = fit_articulated(model, pts, weight, a2, r2, None, params, feet=feet)
+        h2 = inlier_weight(inf2["assign"], inf2["dist"], weight, params.cutoff).sum()
+        if h2 > best[0]:
+            best = (h2, a2, r2, inf2)
+    if best[1] is angles:
+        return angles, root, info, False
+    return best[1], best[2], best[3], True

@@ -6,7 +6,13 @@ camera a block is *empty* (no silhouette pixel in the box of its voxels' pixels:
 no finer test) or *mixed*; only blocks mixed in some camera are refined, and only against the
 cameras where they are mixed. Box counts come from summed-area tables (``cv2.integral``). The
 boxes are computed from the real projected voxel centres (:mod:`dancestream.stages.hull_lut`),
-so the result equals projecting every voxel centre and AND-ing the silhouettes.
+so the result equals projecting every voxel centre and AND-ing the silhouettes. The box levels
+test all (block, camera) pairs still mixed in one vectorised pass; the voxel level goes camera by
+camera, skipping voxels already carved.
+
+"Inside the silhouette" for a projected centre is the ``lookup`` rule
+(:func:`dancestream.stages.hull_lut.lookup_index`): by default any of the 4 pixels around the
+projected centre (``"cell"``); ``"pixel"`` reads only the pixel containing it.
 """
 from __future__ import annotations
 
@@ -17,7 +23,7 @@ import numpy as np
 
 from dancestream.engine.stage import Context, FrameStage, Var
 from dancestream.errors import GraphError
-from dancestream.stages.hull_lut import HullLUT, build_lut
+from dancestream.stages.hull_lut import LOOKUPS, HullLUT, build_lut, cell_masks
 
 
 def _fill_blocks(out: np.ndarray, origins: np.ndarray, size: int) -> None:
@@ -30,13 +36,58 @@ def _fill_blocks(out: np.ndarray, origins: np.ndarray, size: int) -> None:
     view[o[:, 0], :, o[:, 1], :, o[:, 2], :] = True
 
 
+def _any_row(mixed: np.ndarray) -> np.ndarray:
+    """``mixed.any(axis=1)`` for a (n, C) bool array, fast for C a multiple of 8."""
+    if mixed.shape[1] % 8 == 0 and mixed.flags.c_contiguous:
+        return (mixed.view(np.uint64) != 0).any(axis=1) if mixed.shape[1] > 8 else mixed.view(np.uint64)[:, 0] != 0
+    return mixed.any(axis=1)
+
+
+def _box_level(lv, ids: np.ndarray, mixed: np.ndarray, sat: np.ndarray, sat_off: np.ndarray, W1: int,
+               keep: bool) -> np.ndarray:
+    """Test all (block, camera) pairs still mixed at a box level at once; returns ``dead``."""
+    cams, rows = np.nonzero(mixed.T)  # camera-major: each camera's table is read in one sweep
+    key = cams * lv.p00.shape[1] + ids[rows]
+    p00 = lv.p00.reshape(-1)[key] + sat_off[cams]
+    w = lv.w.reshape(-1)[key].astype(np.int32)
+    p10 = p00 + lv.h.reshape(-1)[key].astype(np.int32) * W1
+    cnt = (sat[p10 + w] + sat[p00]) - (sat[p00 + w] + sat[p10])
+    if keep:
+        empty, full = cnt == lv.special.reshape(-1)[key], cnt == lv.area.reshape(-1)[key]
+    else:
+        empty, full = cnt == 0, cnt == lv.special.reshape(-1)[key]
+    mixed[rows[full], cams[full]] = False
+    dead = np.zeros(len(ids), dtype=bool)
+    dead[rows[empty]] = True
+    mixed[dead] = False
+    return dead
+
+
+def _voxel_level(lut: HullLUT, ids: np.ndarray, mixed: np.ndarray, flat: np.ndarray) -> np.ndarray:
+    """Test voxels camera by camera (skipping those already carved); returns ``dead``."""
+    dead = np.zeros(len(ids), dtype=bool)
+    nvox = lut.block**3
+    hw = flat.shape[1] - 1
+    for c in lut.order:
+        sub = np.flatnonzero(mixed[:, c] & ~dead)
+        if len(sub) == 0:
+            continue
+        b = ids[sub]
+        off = lut.offsets[c][b]
+        pix = lut.base[c][b // nvox] + off.astype(np.int32)
+        pix[off == np.iinfo(off.dtype).max] = hw
+        dead[sub[flat[c][pix] == 0]] = True
+    return dead
+
+
 def carve(masks: np.ndarray, lut: HullLUT) -> np.ndarray:
     """Visual hull of one frame.
 
     Parameters
     ----------
     masks : (C, H, W) bool
-        Silhouettes, in the cameras' order of :func:`build_lut`.
+        Silhouettes, in the cameras' order of :func:`build_lut`. How a voxel centre reads
+        them is the table's ``lookup`` rule (:func:`dancestream.stages.hull_lut.lookup_index`).
     lut : HullLUT
 
     Returns
@@ -44,58 +95,62 @@ def carve(masks: np.ndarray, lut: HullLUT) -> np.ndarray:
     (X, Y, Z) bool
         Occupancy on the grid.
     """
-    C = len(lut.pixels)
+    C = len(lut.offsets)
     H, W = lut.image_hw
-    if masks.shape != (C, H, W):
-        raise ValueError(f"masks have shape {masks.shape}, expected {(C, H, W)}")
-    m8 = np.ascontiguousarray(masks).view(np.uint8) if masks.dtype == bool else (masks != 0).astype(np.uint8)
-    sat = [cv2.integral(m8[c], sdepth=cv2.CV_32S).reshape(-1) for c in range(C)]
+    want = (C, H - 1, W - 1) if lut.lookup == "cell" else (C, H, W)
+    if masks.shape != want:
+        raise ValueError(f"masks have shape {masks.shape}, expected {want}")
+    if masks.dtype != bool:
+        masks = np.asarray(masks) != 0
+    if lut.lookup == "cell":
+        masks = cell_masks(masks)
+    m8 = np.ascontiguousarray(masks).view(np.uint8)
+    sat = np.concatenate([cv2.integral(m8[c], sdepth=cv2.CV_32S).reshape(-1) for c in range(C)])
+    sat_off = np.arange(C, dtype=np.int32) * ((H + 1) * (W + 1))
     flat = np.empty((C, H * W + 1), dtype=np.uint8)
     flat[:, : H * W] = m8.reshape(C, -1)
     flat[:, H * W] = 1 if lut.keep_outside else 0
-
+    keep = lut.keep_outside
     out = np.zeros(lut.padded, dtype=bool)
     B = lut.block
-    ids = np.arange(len(lut.block_ids), dtype=np.int64)  # block index at the current level
-    mixed = np.ones((len(ids), C), dtype=bool)
+    Cp = -(-C // 8) * 8  # pad the camera axis so rows are whole 64-bit words
+
+    def fresh(n: int) -> np.ndarray:
+        m = np.zeros((n, Cp), dtype=bool)
+        m[:, :C] = True
+        return m
+
+    if lut.group is not None:
+        ids = np.arange(len(lut.members), dtype=np.int64)
+        mixed = fresh(len(ids))
+        dead = _box_level(lut.group, ids, mixed, sat, sat_off, W + 1, keep)
+        done = ~_any_row(mixed)
+        full = lut.members[ids[done & ~dead]].reshape(-1)
+        _fill_blocks(out, lut.origin[full[full >= 0]], B)
+        rows = lut.members[ids[~done]]
+        mixed = np.repeat(mixed[~done], rows.shape[1], axis=0)
+        rows = rows.reshape(-1)
+        ok = rows >= 0
+        ids, mixed = rows[ok].astype(np.int64), mixed[ok]
+    else:
+        ids = np.arange(len(lut.origin), dtype=np.int64)
+        mixed = fresh(len(ids))
+
     for li, size in enumerate(lut.sizes):
+        if len(ids) == 0:
+            break
         nsub = (B // size) ** 3
         if size == 1:
-            tab = lut.pixels
-        else:
-            lv = lut.levels[li]
-        for c in range(C):
-            if len(ids) == 0:
-                break
-            sub = np.flatnonzero(mixed[:, c])
-            if len(sub) == 0:
-                continue
-            bid = ids[sub]
-            if size == 1:
-                inside = flat[c][tab[c][bid]].view(bool)
-                empty, full = ~inside, inside
-            else:
-                s = sat[c]
-                cr = lv.corners[c][bid]
-                cnt = s[cr[:, 3]] - s[cr[:, 1]] - s[cr[:, 2]] + s[cr[:, 0]]
-                if lut.keep_outside:
-                    empty = cnt == lv.special[c][bid]
-                    full = cnt == lv.area[c][bid]
-                else:
-                    empty = cnt == 0
-                    full = cnt == lv.special[c][bid]
-            mixed[sub[full], c] = False
-            if empty.any():
-                keep = np.ones(len(ids), dtype=bool)
-                keep[sub[empty]] = False
-                ids, mixed = ids[keep], mixed[keep]
-        done = ~mixed.any(axis=1)
-        fin = ids[done]
+            dead = _voxel_level(lut, ids, mixed, flat)
+            k, j = np.divmod(ids[~dead], nsub)
+            out.reshape(-1)[lut.origin_flat[k] + lut.local_flat[j]] = True
+            break
+        dead = _box_level(lut.levels[li], ids, mixed, sat, sat_off, W + 1, keep)
+        done = ~_any_row(mixed)
+        fin = ids[done & ~dead]
         if len(fin):
             k, j = np.divmod(fin, nsub)
             _fill_blocks(out, lut.origin[k] + lut.local[size][j], size)
-        if size == 1:
-            break
         ids, mixed = ids[~done], mixed[~done]
         r = (size // lut.sizes[li + 1]) ** 3
         ids = (ids[:, None] * r + np.arange(r)).reshape(-1)
@@ -115,6 +170,13 @@ class CarveHull(FrameStage):
         Keep voxels whose centre projects off an image (default False: carve them).
     block : int
         Top block edge in voxels, a power of two (default 8).
+    lookup : {"cell", "pixel"}
+        How a projected voxel centre reads a silhouette. ``"cell"`` (default): inside when any
+        of the 4 pixels around the projected centre is foreground (the silhouette as the region
+        within one pixel pitch of its foreground pixel centres: a body point is never lost to
+        the half-pixel rounding, true-body recall >= 0.99 on the synthetic takes).
+        ``"pixel"``: the pixel containing the centre (tighter hull; thin limbs lose their
+        outline voxels whenever one camera rounds them out).
     """
 
     name = "hull.carve"
@@ -122,7 +184,7 @@ class CarveHull(FrameStage):
     version = "1"
 
     def __init__(self, **params: Any) -> None:
-        known = {"keep_outside", "block"}
+        known = {"keep_outside", "block", "lookup"}
         bad = set(params) - known
         if bad:
             raise GraphError(f"hull.carve: unknown parameter(s) {sorted(bad)}; known: {sorted(known)}")
@@ -132,16 +194,21 @@ class CarveHull(FrameStage):
         block = params.get("block", 8)
         if not isinstance(block, int) or isinstance(block, bool) or block < 1 or block > 64 or block & (block - 1):
             raise GraphError(f"hull.carve: block must be a power of two from 1 to 64, got {block!r}")
-        super().__init__(keep_outside=keep, block=block)
+        lookup = params.get("lookup", "cell")
+        if lookup not in LOOKUPS:
+            raise GraphError(f"hull.carve: lookup must be one of {', '.join(LOOKUPS)}, got {lookup!r}")
+        super().__init__(keep_outside=keep, block=block, lookup=lookup)
 
     def outputs(self, ctx: Context) -> dict[str, Var]:
         return {"hull/occupancy": Var(("x", "y", "z"), "bool", attrs={
             "units": "1", "long_name": "visual hull occupancy",
             "description": "voxel centre projects inside the silhouette of every camera",
+            "lookup": self.params["lookup"],
             "voxel_size_m": float(ctx.grid.voxel)})}
 
     def setup(self, ctx: Context) -> HullLUT:
-        return build_lut(ctx.cameras, ctx.grid, block=self.params["block"], keep_outside=self.params["keep_outside"])
+        return build_lut(ctx.cameras, ctx.grid, block=self.params["block"], keep_outside=self.params["keep_outside"],
+                         lookup=self.params["lookup"])
 
     def compute(self, static: HullLUT, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return {"hull/occupancy": carve(np.asarray(inputs["silhouettes/mask"], dtype=bool), static)}

@@ -1,21 +1,27 @@
 """Per-take lookup tables for coarse-to-fine carving of the visual hull.
 
 The padded voxel grid is cut into top blocks of ``B^3`` voxels (``B`` a power of two). Inside a
-top block voxels are stored in Morton (Z-) order, so every aligned sub-cube of ``s^3`` voxels
-(``s`` a power of two) is a contiguous run. For every camera and every block of every level the
-table keeps the *bounding box of the pixels of the block's voxel centres* (computed from the
-actual projected centres, so it is exact under lens distortion) as four flat indices into the
-camera's summed-area table, plus a count threshold; at the voxel level it keeps the flat pixel
-index of each voxel centre. Only top blocks that can ever be occupied are kept (in carve mode:
-blocks with at least one voxel centre inside every image).
+top block voxels are stored in Morton (Z-) order, so every aligned sub-cube of ``s^3`` voxels is a
+contiguous run and the children of sub-block ``n`` are ``n * r + arange(r)``. Above the top
+blocks, *groups* of ``g^3`` top blocks form one more level. For every camera and every block of
+every level the table keeps the bounding box of the pixels of the block's voxel centres —
+computed from the actual projected centres, so it is exact under lens distortion — as a corner
+index into the camera's summed-area table and a height and width, plus the pixel count meaning
+"full" (or "empty" in keep mode); at the voxel level it keeps each voxel centre's pixel as a
+16-bit offset from its top block's box corner (about 2 bytes per voxel and camera). Only top
+blocks that can ever be occupied are kept (in carve mode: blocks with at least one voxel centre
+inside every image).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
-from dancestream.stages.projection import OUTSIDE, voxel_pixels
+from dancestream.stages.projection import _rotation, project_camera_coords
+
+_BIG = np.int32(1 << 20)
 
 
 def morton_offsets(block: int) -> np.ndarray:
@@ -30,71 +36,204 @@ def morton_offsets(block: int) -> np.ndarray:
 
 
 @dataclass
-class LevelTable:
-    """Boxes of the blocks of one level (block edge ``size`` voxels), per camera.
+class Level:
+    """Blocks of one level, per camera: the pixel box of each block's voxel centres.
 
-    ``corners[c, n]`` are the flat summed-area-table indices ``(r0, c0), (r0, c1+1), (r1+1, c0),
-    (r1+1, c1+1)`` of block ``n``'s pixel box; ``special[c, n]`` is, in carve mode, the pixel count
-    that means "full" (the box area, or -1 when some voxel falls off the image) and, in keep mode,
-    the count that means "empty" (0, or -1 when some voxel falls off the image).
+    ``p00[c, n]``: flat index ``r0 * (W + 1) + c0`` of the box's top-left corner in camera
+    ``c``'s summed-area table (``W`` the lookup image width); ``h``, ``w``: box height and width
+    (0 when no voxel of the block is on the image). ``special[c, n]``: carve mode, the count
+    meaning "full" (box area, or -1 when a voxel is off the image); keep mode, the count meaning
+    "empty" (0, or -1 when a voxel is off the image). ``area`` (keep mode only): box area.
     """
 
     size: int
-    corners: np.ndarray  # (C, N, 4) int32
+    p00: np.ndarray  # (C, N) int32
+    h: np.ndarray  # (C, N) uint8 or uint16
+    w: np.ndarray  # (C, N) uint8 or uint16 (uint16 for the Morton levels)
     special: np.ndarray  # (C, N) int32
-    area: np.ndarray  # (C, N) int32 (keep mode "full" threshold)
+    area: np.ndarray | None
+
+    @property
+    def nbytes(self) -> int:
+        return sum(x.nbytes for x in (self.p00, self.h, self.w, self.special) + ((self.area,) if self.area is not None else ()))
 
 
 @dataclass
 class HullLUT:
     """Everything :func:`dancestream.stages.hull.carve` needs about a take's cameras and grid."""
 
-    shape: tuple[int, int, int]  # grid shape (unpadded)
-    padded: tuple[int, int, int]
+    shape: tuple[int, int, int]  # grid shape
+    padded: tuple[int, int, int]  # grid shape padded to whole top blocks
     block: int
-    sizes: tuple[int, ...]  # level block sizes, block ... 1
+    sizes: tuple[int, ...]  # Morton level block edges: block, ..., 1
     keep_outside: bool
-    image_hw: tuple[int, int]
-    block_ids: np.ndarray  # (K,) top-block index in the padded block grid
+    image_hw: tuple[int, int]  # size of the lookup images (masks, or masks + 1 for "cell")
+    lookup: str
+    order: np.ndarray  # camera processing order (most different views first)
     origin: np.ndarray  # (K, 3) int32 voxel origin of each kept top block
-    levels: list[LevelTable]  # one per size > 1
-    pixels: np.ndarray  # (C, K * B^3) int32 flat pixel index per voxel (OUTSIDE -> H*W)
-    local: dict[int, np.ndarray] = field(default_factory=dict)  # size -> (B/s)^3 x 3 local origins
+    members: np.ndarray | None  # (G, g^3) int32 kept top blocks of each group, -1 for none
+    group: Level | None
+    levels: list[Level]  # one per Morton size > 1
+    base: np.ndarray  # (C, K) int32 flat lookup-image index of each top block's box corner
+    offsets: list[np.ndarray]  # per camera (K * B^3,) voxel pixel minus base (uint16 or int32); max = off-image
+    local: dict[int, np.ndarray]  # size -> local origins of the sub-blocks, Morton order
+    origin_flat: np.ndarray  # (K,) int64 flat index of each top block's origin in the padded grid
+    local_flat: np.ndarray  # (B^3,) int64 flat offset of each Morton-ordered voxel in the padded grid
 
     @property
     def nbytes(self) -> int:
-        n = self.pixels.nbytes + self.origin.nbytes + self.block_ids.nbytes
-        for lv in self.levels:
-            n += lv.corners.nbytes + lv.special.nbytes + lv.area.nbytes
-        return n
+        n = sum(p.nbytes for p in self.offsets) + self.base.nbytes + self.origin.nbytes
+        n += 0 if self.members is None else self.members.nbytes
+        return n + sum(lv.nbytes for lv in self.levels + ([self.group] if self.group is not None else []))
 
 
-def _boxes(rows: np.ndarray, cols: np.ndarray, inside: np.ndarray, width: int, keep: bool):
-    """Box tables of blocks whose voxel pixels are the last axis of ``rows``/``cols``."""
-    big = np.int32(1 << 20)
-    r0 = np.where(inside, rows, big).min(axis=-1)
-    c0 = np.where(inside, cols, big).min(axis=-1)
-    r1 = np.where(inside, rows, -1).max(axis=-1) + 1
-    c1 = np.where(inside, cols, -1).max(axis=-1) + 1
-    nin = inside.sum(axis=-1)
-    some = nin > 0
-    r0 = np.where(some, r0, 0)
-    c0 = np.where(some, c0, 0)
-    r1 = np.where(some, r1, 0)
-    c1 = np.where(some, c1, 0)
-    w1 = width + 1
-    corners = np.stack([r0 * w1 + c0, r0 * w1 + c1, r1 * w1 + c0, r1 * w1 + c1], axis=-1).astype(np.int32)
-    area = ((r1 - r0) * (c1 - c0)).astype(np.int32)
-    alls = nin == inside.shape[-1]
+def _halve(a: np.ndarray, fn, axis: int) -> np.ndarray:
+    """Reduce a power-of-two-long ``axis`` with ``fn`` by halving (fast on short axes)."""
+    while a.shape[axis] > 1:
+        h = a.shape[axis] // 2
+        lo = [slice(None)] * a.ndim
+        hi = [slice(None)] * a.ndim
+        lo[axis], hi[axis] = slice(0, h), slice(h, None)
+        a = fn(a[tuple(lo)], a[tuple(hi)])
+    return np.squeeze(a, axis=axis)
+
+
+def _stats_from_pixels(rows: np.ndarray, cols: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    """Box statistics ``(..., 6)`` int16 = r0, c0, r1, c1 (one past), n_inside, n_total over the
+    last (power-of-two, <= 64) axis of voxel rows/cols."""
+    out = np.empty(rows.shape[:-1] + (6,), dtype=np.int16)
+    if inside.all():  # the common case: every voxel on the image
+        out[..., 0] = _halve(rows, np.minimum, -1)
+        out[..., 1] = _halve(cols, np.minimum, -1)
+        out[..., 2] = _halve(rows, np.maximum, -1) + 1
+        out[..., 3] = _halve(cols, np.maximum, -1) + 1
+        out[..., 4] = out[..., 5] = rows.shape[-1]
+        return out
+    big, neg = np.int16(16384), np.int16(-1)
+    out[..., 0] = _halve(np.where(inside, rows, big), np.minimum, -1)
+    out[..., 1] = _halve(np.where(inside, cols, big), np.minimum, -1)
+    out[..., 2] = _halve(np.where(inside, rows, neg), np.maximum, -1) + 1
+    out[..., 3] = _halve(np.where(inside, cols, neg), np.maximum, -1) + 1
+    out[..., 4] = _halve(inside.astype(np.int16), np.add, -1)
+    out[..., 5] = rows.shape[-1]
+    return out
+
+
+def _merge_stats(st: np.ndarray) -> np.ndarray:
+    """Merge statistics ``(..., m, 6)`` of ``m`` children (``m`` a power of two) into ``(..., 6)``."""
+    out = np.empty(st.shape[:-2] + (6,), dtype=np.int32)
+    m = st.shape[-2]
+    if m & (m - 1):
+        out[..., 0:2] = st[..., 0:2].min(axis=-2)
+        out[..., 2:4] = st[..., 2:4].max(axis=-2)
+        out[..., 4:6] = st[..., 4:6].sum(axis=-2)
+        return out
+    out[..., 0:2] = _halve(st[..., 0:2], np.minimum, -2)
+    out[..., 2:4] = _halve(st[..., 2:4], np.maximum, -2)
+    out[..., 4:6] = _halve(st[..., 4:6], np.add, -2)
+    return out
+
+
+def _tables(st: np.ndarray, width: int, keep: bool):
+    """``(p00, h, w, special, area)`` from box statistics ``(N, 6)`` (see :class:`Level`)."""
+    some = st[:, 4] > 0
+    r0, c0, r1, c1 = (np.where(some, st[:, i], 0) for i in range(4))
+    h, w = r1 - r0, c1 - c0
+    area = (h * w).astype(np.int32)
+    alls = st[:, 4] == st[:, 5]
+    special = np.where(alls, 0 if keep else area, -1).astype(np.int32)
+    small = np.uint8 if max(int(h.max(initial=0)), int(w.max(initial=0))) < 256 else np.uint16
+    return ((r0 * (width + 1) + c0).astype(np.int32), h.astype(small), w.astype(small), special,
+            area if keep else None)
+
+
+def _empty_level(size: int, C: int, n: int, keep: bool) -> Level:
+    return Level(size, np.empty((C, n), np.int32), np.empty((C, n), np.uint16), np.empty((C, n), np.uint16),
+                 np.empty((C, n), np.int32), np.empty((C, n), np.int32) if keep else None)
+
+
+def _fill_level(lv: Level, c: int, st: np.ndarray, width: int, keep: bool) -> None:
+    p00, h, w, special, area = _tables(st, width, keep)
+    lv.p00[c], lv.h[c], lv.w[c], lv.special[c] = p00, h, w, special
     if keep:
-        special = np.where(alls, 0, -1).astype(np.int32)
-    else:
-        special = np.where(alls, area, -1).astype(np.int32)
-    return corners, special, area
+        lv.area[c] = area
 
 
-def build_lut(cameras: list, grid, block: int = 8, sizes: tuple[int, ...] | None = None,
-              keep_outside: bool = False, chunk_blocks: int = 256) -> HullLUT:
+def _level(size: int, stats: list[np.ndarray], width: int, keep: bool) -> Level:
+    tabs = [_tables(st, width, keep) for st in stats]
+    small = np.uint16 if any(t[1].dtype == np.uint16 or t[2].dtype == np.uint16 for t in tabs) else np.uint8
+    return Level(size, np.stack([t[0] for t in tabs]), np.stack([t[1] for t in tabs]).astype(small),
+                 np.stack([t[2] for t in tabs]).astype(small), np.stack([t[3] for t in tabs]),
+                 np.stack([t[4] for t in tabs]) if keep else None)
+
+
+def camera_order(cameras: list) -> np.ndarray:
+    """Cameras ordered so each next one looks as differently as possible (farthest-point)."""
+    d = np.array([c.R[2] for c in cameras])
+    order = [0]
+    best = d @ d[0]
+    while len(order) < len(cameras):
+        cand = np.argmin(np.where(np.isin(np.arange(len(d)), order), np.inf, np.abs(best)))
+        order.append(int(cand))
+        best = np.maximum(np.abs(best), np.abs(d @ d[cand]))
+    return np.array(order)
+
+
+LOOKUPS = ("cell", "pixel")
+
+
+def lookup_index(u: np.ndarray, v: np.ndarray, height: int, width: int, lookup: str):
+    """Row, column and validity of projected points in a camera's *lookup image*.
+
+    ``"pixel"``: the pixel containing the point (``round``); the lookup image is the mask.
+    ``"cell"``: the 2x2 cell of pixel centres around the point (``floor``); the lookup image is
+    ``(H + 1, W + 1)``, entry ``(r, c)`` true when any of pixels ``(r-1..r, c-1..c)`` is
+    foreground (:func:`cell_masks`), i.e. the point is within one pixel pitch of a foreground
+    pixel centre along both axes. Behind-camera points (NaN) are invalid.
+    """
+    with np.errstate(invalid="ignore"):
+        if lookup == "pixel":
+            col, row = np.floor(u + 0.5), np.floor(v + 0.5)
+            inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
+        else:
+            col, row = np.floor(u) + 1, np.floor(v) + 1
+            inside = (col >= 0) & (col <= width) & (row >= 0) & (row <= height)
+    return row, col, inside
+
+
+def cell_masks(masks: np.ndarray) -> np.ndarray:
+    """``(C, H + 1, W + 1)`` lookup images of the ``"cell"`` rule (see :func:`lookup_index`)."""
+    C, H, W = masks.shape
+    out = np.empty((C, H + 1, W + 1), dtype=bool)
+    k = np.ones((2, 2), np.uint8)
+    for c in range(C):
+        p = cv2.copyMakeBorder(np.ascontiguousarray(masks[c]).view(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+        out[c] = cv2.dilate(p, k, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT, borderValue=0)[: H + 1, : W + 1] > 0
+    return out
+
+
+def _block_pixels(cam, grid, origins: np.ndarray, local: np.ndarray, shape, pad: bool, lookup: str = "cell"):
+    """Rows, columns (int16) in the lookup image and on-image flags ``(n, B^3)`` of the voxels of
+    top blocks with voxel ``origins`` ``(n, 3)`` (see :func:`lookup_index`)."""
+    R = _rotation(cam)
+    v = grid.voxel
+    lo = np.asarray(grid.lo, dtype=np.float64)
+    base = (lo + (origins + 0.5) * v) @ R.T + cam.T  # (n, 3) camera coords of block's first centre
+    off = (local * v) @ R.T  # (B^3, 3)
+    xc = base[:, 0:1] + off[None, :, 0]
+    yc = base[:, 1:2] + off[None, :, 1]
+    zc = base[:, 2:3] + off[None, :, 2]
+    u, vv = project_camera_coords(cam, xc, yc, zc)
+    row, col, inside = lookup_index(u, vv, cam.height, cam.width, lookup)
+    if pad:
+        inside &= ~((origins[:, None, :] + local[None]) >= np.asarray(shape)).any(axis=-1)
+    row = np.where(inside, row, 0).astype(np.int16)
+    col = np.where(inside, col, 0).astype(np.int16)
+    return row, col, inside
+
+
+def build_lut(cameras: list, grid, block: int = 8, group: int = 4, keep_outside: bool = False,
+              lookup: str = "cell", chunk_blocks: int = 512) -> HullLUT:
     """Precompute the carving tables of a take.
 
     Parameters
@@ -102,67 +241,115 @@ def build_lut(cameras: list, grid, block: int = 8, sizes: tuple[int, ...] | None
     cameras : list of Camera
     grid : Grid
     block : int
-        Edge of the top blocks in voxels (a power of two).
-    sizes : tuple of int, optional
-        Block edges of the levels, decreasing powers of two from ``block`` to 1 (default: halving).
+        Edge of the top blocks in voxels (a power of two); levels halve down to single voxels.
+    group : int
+        Top blocks per group edge for the coarsest level (1: no group level).
     keep_outside : bool
         Treat voxel centres that project off an image (or behind the camera) as inside that
         camera's silhouette instead of carving them.
+    lookup : {"cell", "pixel"}
+        How a projected centre reads the silhouette (:func:`lookup_index`).
     chunk_blocks : int
         Top blocks projected at a time (bounds the set-up memory).
     """
-    if sizes is None:
-        sizes = tuple(block >> i for i in range(block.bit_length()))
-    sizes = tuple(int(s) for s in sizes)
-    if sizes[0] != block or sizes[-1] != 1 or any(a <= b or a % b for a, b in zip(sizes, sizes[1:])):
-        raise ValueError(f"levels {sizes} must decrease from {block} to 1, each dividing the previous")
+    sizes = tuple(block >> i for i in range(block.bit_length()))
     shape = tuple(int(n) for n in grid.shape)
     nb = tuple(-(-n // block) for n in shape)
     padded = tuple(n * block for n in nb)
-    H, W = cameras[0].height, cameras[0].width
-    if any((c.height, c.width) != (H, W) for c in cameras):
+    pad = padded != shape
+    if lookup not in LOOKUPS:
+        raise ValueError(f"lookup must be one of {LOOKUPS}, got {lookup!r}")
+    H0, W0 = cameras[0].height, cameras[0].width
+    if any((c.height, c.width) != (H0, W0) for c in cameras):
         raise ValueError("all cameras must have the same image size")
-    local = morton_offsets(block)  # (B^3, 3)
+    H, W = (H0 + 1, W0 + 1) if lookup == "cell" else (H0, W0)  # the lookup image
+    local = morton_offsets(block)
     nvox = block**3
     bxyz = np.stack(np.unravel_index(np.arange(int(np.prod(nb))), nb), axis=1).astype(np.int64)
+    order = camera_order(cameras)
 
+    # per camera (in processing order): voxel pixels of the candidate blocks, pruning blocks
+    # that some camera does not see (carve mode), and the finest box statistics
     cand = np.arange(len(bxyz))
-    per_cam: list[tuple[np.ndarray, np.ndarray]] = []  # (block ids, pixels (n, B^3))
-    for cam in cameras:
-        pix = np.empty((len(cand), nvox), dtype=np.int32)
+    per_cam: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    fine = min(8, nvox)
+    for c in order:
+        offs, bases, sts = [], [], []
+        wide = False
         for a in range(0, len(cand), chunk_blocks):
-            ids = cand[a:a + chunk_blocks]
-            ijk = bxyz[ids][:, None, :] * block + local[None]
-            p = voxel_pixels(cam, grid, ijk)
-            pad = (ijk >= np.asarray(shape)).any(axis=-1)
-            p[pad] = OUTSIDE
-            pix[a:a + chunk_blocks] = p
+            sl = slice(a, a + chunk_blocks)
+            row, col, inside = _block_pixels(cameras[c], grid, bxyz[cand[sl]] * block, local, shape, pad, lookup)
+            n = len(row)
+            st = _stats_from_pixels(row.reshape(n, -1, fine), col.reshape(n, -1, fine), inside.reshape(n, -1, fine))
+            r0 = np.where(st[:, :, 4] > 0, st[:, :, 0], 16384).min(axis=1).astype(np.int32)
+            c0 = np.where(st[:, :, 4] > 0, st[:, :, 1], 16384).min(axis=1).astype(np.int32)
+            r0, c0 = np.where(r0 == 16384, 0, r0), np.where(c0 == 16384, 0, c0)
+            off = (row.astype(np.int32) - r0[:, None]) * W + (col.astype(np.int32) - c0[:, None])
+            off[~inside] = -1
+            wide |= bool(off.max(initial=0) >= 65535)
+            offs.append(off.astype(np.uint16) if not wide else off)
+            bases.append((r0 * W + c0).astype(np.int32))
+            sts.append(st)
+        if wide:  # some block spans > 65535 pixels of offset: 32-bit offsets for this camera
+            parts = []
+            for o in offs:
+                o32 = o.astype(np.int32)
+                o32[(o == 65535) if o.dtype == np.uint16 else (o < 0)] = np.iinfo(np.int32).max
+                parts.append(o32)
+            off = np.concatenate(parts)
+        else:
+            off = np.concatenate(offs)  # -1 wrapped to 65535: off the image
+        base_c, st = np.concatenate(bases), np.concatenate(sts)
+        del offs, sts
         if not keep_outside:
-            seen = (pix != OUTSIDE).any(axis=1)
-            cand, pix = cand[seen], pix[seen]
-        per_cam.append((cand, pix))
+            seen = st[:, :, 4].any(axis=1)
+            if not seen.all():
+                cand, off, base_c, st = cand[seen], off[seen], base_c[seen], st[seen]
+        per_cam[int(c)] = (cand, off, base_c, st)
     final = cand
-    pixels = np.empty((len(cameras), len(final) * nvox), dtype=np.int32)
-    for c, (ids, pix) in enumerate(per_cam):
-        rows = pix[np.searchsorted(ids, final)]
-        pixels[c] = np.where(rows == OUTSIDE, H * W, rows).reshape(-1)
-    del per_cam
+    K, C = len(final), len(cameras)
+    offsets = []
+    base = np.empty((C, K), dtype=np.int32)
+    nlev = len(sizes) - 1
+    levels = [_empty_level(sizes[li], C, K * (block // sizes[li]) ** 3, keep_outside) for li in range(nlev)]
+    top_stats: list[np.ndarray] = []
+    for c in range(C):
+        ids, off, base_c, st = per_cam.pop(c)
+        if len(ids) != K:
+            sel = np.searchsorted(ids, final)
+            off, base_c, st = off[sel], base_c[sel], st[sel]
+        offsets.append(off.reshape(-1))
+        base[c] = base_c
+        del off
+        # box statistics bottom-up: the finest level from voxels, then each from its children
+        st = st.reshape(-1, 6).astype(np.int32)
+        for li in range(nlev - 1, -1, -1):
+            if li < nlev - 1:
+                st = _merge_stats(st.reshape(-1, 8, 6))
+            _fill_level(levels[li], c, st, W, keep_outside)
+        del ids
+        if nlev:
+            top_stats.append(st)
 
-    levels = []
-    for s in sizes[:-1]:
-        nsub = (block // s) ** 3
-        C, K = len(cameras), len(final)
-        corners = np.empty((C, K * nsub, 4), dtype=np.int32)
-        special = np.empty((C, K * nsub), dtype=np.int32)
-        area = np.empty((C, K * nsub), dtype=np.int32)
+    members = grp = None
+    if group > 1 and K > 0:
+        gshape = tuple(-(-n // group) for n in nb)
+        gid = np.ravel_multi_index(tuple((bxyz[final] // group).T), gshape)
+        slot = np.ravel_multi_index(tuple((bxyz[final] % group).T), (group,) * 3)
+        used, ginv = np.unique(gid, return_inverse=True)
+        members = np.full((len(used), group**3), -1, dtype=np.int32)
+        members[ginv, slot] = np.arange(K, dtype=np.int32)
+        if not nlev:
+            raise ValueError("a group level needs blocks of at least 2 voxels")
+        gst = []
         for c in range(C):
-            p = pixels[c].reshape(K, nsub, s**3)
-            inside = p < H * W
-            cr, sp, ar = _boxes(p // W, p % W, inside, W, keep_outside)
-            corners[c] = cr.reshape(-1, 4)
-            special[c] = sp.reshape(-1)
-            area[c] = ar.reshape(-1)
-        levels.append(LevelTable(s, corners, special, area))
+            st = np.concatenate([top_stats[c], np.array([[_BIG, _BIG, -1, -1, 0, 0]], dtype=np.int32)])
+            gst.append(_merge_stats(st[members]))
+        grp = _level(block * group, gst, W, keep_outside)
     locs = {s: local[:: s**3] for s in sizes}
-    return HullLUT(shape, padded, block, sizes, keep_outside, (H, W), final.astype(np.int32),
-                   (bxyz[final] * block).astype(np.int32), levels, pixels, locs)
+    origin = (bxyz[final] * block).astype(np.int32)
+    Y, Z = padded[1], padded[2]
+    o = origin.astype(np.int64)
+    return HullLUT(shape, padded, block, sizes, keep_outside, (H, W), lookup, order, origin, members, grp, levels,
+                   base, offsets, locs, (o[:, 0] * Y + o[:, 1]) * Z + o[:, 2],
+                   (local[:, 0] * Y + local[:, 1]) * Z + local[:, 2])

@@ -31,7 +31,7 @@ def nominal_sections(lengths: np.ndarray, height: float) -> np.ndarray:
     sec = np.zeros((len(PARTS), shp.N_SECTION))
     for i, p in enumerate(PARTS):
         ry, rz = NOMINAL_RADIUS[p]
-        sec[i] = [0.0, lengths[i], 0.0, 0.0, ry * s, rz * s, 0.5 * (ry + rz) * s]
+        sec[i] = [0.0, lengths[i], 0.0, 0.0, ry * s, rz * s, 0.5 * (ry + rz) * s, 0.0, 0.0, 0.0, 0.5 * (ry + rz) * s]
     return sec
 
 
@@ -56,7 +56,7 @@ def label_frame0(
     box = lb.Box(idx)
     lab = None
     for it in range(n_iter + 1):
-        lab, _ = lb.section_labels(pts, W, o, sec)
+        lab = lb.key_labels(pts, W, o, sec)
         lab = lb.keep_largest(box, lab)
         if it == n_iter:
             break
@@ -67,6 +67,116 @@ def label_frame0(
                 new[i] = shp.fit_section((pts[sel] - o[i]) @ W[i], L[i], *shp.EXTEND[i])
         sec = new
     return lab, sec
+
+
+def core_sections(
+    pts: np.ndarray, labels: np.ndarray, joints: np.ndarray, k: float = 1.15, slack: float = 0.015, interior: float = 0.3
+) -> np.ndarray:
+    """Sections ``(11, N)`` of the parts' cores: each part's voxels within ``k`` nominal radii
+    (+ ``slack`` for the loose hull) of its bone, so hanging sleeves and robes do not define
+    where the fit puts the bones."""
+    W, o = kin.frames_from_joints(joints)
+    L = kin.bone_lengths(joints)
+    s = float(joints[:, 2].max() - joints[:, 2].min()) / 0.95 / 1.7
+    out = nominal_sections(L, s * 1.7)
+    for i, p in enumerate(PARTS):
+        q = (pts[labels == i + 1] - o[i]) @ W[i]
+        r = k * max(NOMINAL_RADIUS[p]) * s + slack
+        core = q[np.hypot(q[:, 1], q[:, 2]) <= r]
+        if len(core) >= 20:
+            out[i] = shp.fit_section(core, L[i], *shp.EXTEND[i])
+        # beyond a joint the neighbouring part takes over: short end radii there
+        start, end = shp.EXTEND[i]
+        if not start:
+            out[i, 6] *= interior
+        if not end:
+            out[i, 10] *= interior
+    return out
+
+
+def foot_cores(pts: np.ndarray, labels: np.ndarray, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Extra cores for the feet, fixed in the shins' frames: the shin voxels below the ankle,
+    on an axis from the ankle along the foot. Returns ``extra_core`` (NaN rows elsewhere),
+    ``extra_axes`` and ``extra_offset`` in the part frames."""
+    W, o = kin.frames_from_joints(joints)
+    L = kin.bone_lengths(joints)
+    P = len(PARTS)
+    core = np.full((P, shp.N_SECTION), np.nan)
+    axes = np.tile(np.eye(3), (P, 1, 1))
+    off = np.zeros((P, 3))
+    for p in ("R-Shin", "L-Shin"):
+        i = PARTS.index(p)
+        q = (pts[labels == i + 1] - o[i]) @ W[i]
+        foot = q[q[:, 0] > L[i] - 0.02]
+        if len(foot) < 30:
+            continue
+        ank = np.array([L[i], 0.0, 0.0])
+        d = foot.mean(axis=0) - ank
+        d[0] = 0.0  # along the sole: perpendicular to the shin
+        if np.linalg.norm(d) < 1e-3:
+            continue
+        x = d / np.linalg.norm(d)
+        z = np.array([1.0, 0.0, 0.0])  # the foot's z runs down the shin
+        y = np.cross(z, x)
+        A = np.stack([x, y, z], axis=1)
+        qf = (foot - ank) @ A
+        sec = shp.fit_section(qf, float(np.percentile(qf[:, 0], 99.0)), True, True)
+        sec[0] = min(sec[0], float(np.percentile(qf[:, 0], 1.0)))
+        core[i], axes[i], off[i] = sec, A, ank
+    return core, axes, off
+
+
+def foot_anchors0(pts: np.ndarray, labels: np.ndarray, joints: np.ndarray, slab: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
+    """Frame-0 foot anchors: centroid of each shin's voxels within ``slab`` m of the floor, in
+    the shin frame; and the slab's top height per part (NaN for non-shins)."""
+    W, o = kin.frames_from_joints(joints)
+    P = len(PARTS)
+    anc = np.full((P, 3), np.nan)
+    top = np.full(P, np.nan)
+    z0 = float(pts[:, 2].min())
+    for p in ("R-Shin", "L-Shin"):
+        i = PARTS.index(p)
+        sel = (labels == i + 1) & (pts[:, 2] < z0 + slab)
+        if sel.sum() >= 20:
+            anc[i] = W[i].T @ (pts[sel].mean(axis=0) - o[i])
+            top[i] = z0 + slab
+    return anc, top
+
+
+def feet_observed(pts: np.ndarray, idx: np.ndarray, model, W: np.ndarray, o: np.ndarray, gate: float = 0.15) -> np.ndarray | None:
+    """Centroids ``(11, 3)`` of the two connected blobs of hull voxels below the frame-0 slab
+    height (the feet and lower shins, visible below a robe), matched to the predicted foot
+    anchors; None when the feet are not two separate blobs near their predictions."""
+    from scipy import ndimage
+
+    shins = np.flatnonzero(np.isfinite(model.slab_top))
+    if len(shins) != 2:
+        return None
+    sel = np.flatnonzero(pts[:, 2] < float(np.nanmax(model.slab_top)))
+    if len(sel) < 40:
+        return None
+    box = lb.Box(idx[sel])
+    comp, n = ndimage.label(box.dense(np.ones(len(sel), bool), dtype=bool))
+    if n < 2:
+        return None
+    c = box.gather(comp)
+    sizes = np.bincount(c, minlength=n + 1)
+    sizes[0] = 0
+    big = np.argsort(sizes)[::-1][:2]
+    if sizes[big[1]] < 0.25 * sizes[big[0]]:
+        return None
+    cent = np.array([pts[sel][c == b].mean(axis=0) for b in big])
+    pred = np.array([o[i] + W[i] @ model.foot_anchor[i] for i in shins])
+    d = np.linalg.norm(pred[:, None] - cent[None], axis=2)
+    if d[0, 0] + d[1, 1] <= d[0, 1] + d[1, 0]:
+        match = (0, 1)
+    else:
+        match = (1, 0)
+    out = np.full((len(PARTS), 3), np.nan)
+    for k, i in enumerate(shins):
+        if d[k, match[k]] < gate:
+            out[i] = cent[match[k]]
+    return out
 
 
 def joints_array(joints: dict[str, np.ndarray]) -> np.ndarray:

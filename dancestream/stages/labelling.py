@@ -16,10 +16,27 @@ N_PARTS = 11
 _NB6 = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.int64)
 
 
+def bounding_box(occ: np.ndarray) -> tuple[slice, slice, slice] | None:
+    """Slices of the smallest box holding the True voxels of ``occ`` (None when empty)."""
+    xy = np.any(occ, axis=2)
+    xs, ys = np.flatnonzero(xy.any(axis=1)), np.flatnonzero(xy.any(axis=0))
+    if len(xs) == 0:
+        return None
+    sx, sy = slice(int(xs[0]), int(xs[-1]) + 1), slice(int(ys[0]), int(ys[-1]) + 1)
+    zs = np.flatnonzero(np.any(occ[sx, sy], axis=(0, 1)))
+    return sx, sy, slice(int(zs[0]), int(zs[-1]) + 1)
+
+
 def occupied_voxels(occ: np.ndarray) -> np.ndarray:
     """Grid indices ``(N, 3)`` of the True voxels of a dense ``(X, Y, Z)`` array (C order)."""
-    flat = np.flatnonzero(np.asarray(occ).ravel())
-    return np.stack(np.unravel_index(flat, occ.shape), axis=1).astype(np.int64)
+    occ = np.asarray(occ)
+    bb = bounding_box(occ)
+    if bb is None:
+        return np.zeros((0, 3), dtype=np.int64)
+    sub = occ[bb]
+    flat = np.flatnonzero(sub)
+    idx = np.stack(np.unravel_index(flat, sub.shape), axis=1).astype(np.int64)
+    return idx + np.array([b.start for b in bb], dtype=np.int64)
 
 
 class Box:
@@ -173,6 +190,36 @@ def mahalanobis_labels(pts: np.ndarray, g_w: np.ndarray, R_w: np.ndarray, varian
     """Eq. (5): label of the part with the smallest Mahalanobis distance, ``(N,)`` uint8."""
     d = np.stack([shp.mahalanobis(pts, g_w[i], R_w[i], variance[i]) for i in range(len(g_w))], axis=1)
     return (np.argmin(d, axis=1) + 1).astype(np.uint8)
+
+
+def key_labels_blocked(
+    pts: np.ndarray, inv: np.ndarray, block_pts: np.ndarray, W: np.ndarray, o: np.ndarray, section: np.ndarray, n_cand: int = 3
+) -> np.ndarray:
+    """:func:`key_labels` where each voxel only weighs the ``n_cand`` parts with the smallest key
+    at its block's centroid (``block_pts`` ``(M, 3)``, ``inv`` ``(N,)`` block of each voxel)."""
+    kb = np.stack([shp.section_key(block_pts, W[i], o[i], section[i]) for i in range(len(W))], axis=1)
+    cand = np.argsort(kb, axis=1, kind="stable")[:, :n_cand][inv]
+    best = np.full(len(pts), np.inf)
+    lab = cand[:, 0].copy()
+    hit = np.zeros((len(pts), len(W) + 1), dtype=bool)
+    rows = np.arange(len(pts))
+    for c in range(cand.shape[1]):
+        hit[rows, cand[:, c]] = True
+    for i in range(len(W)):
+        sel = np.flatnonzero(hit[:, i])
+        if len(sel) == 0:
+            continue
+        k = shp.section_key(pts[sel], W[i], o[i], section[i])
+        better = k < best[sel]
+        best[sel[better]] = k[better]
+        lab[sel[better]] = i
+    return (lab + 1).astype(np.uint8)
+
+
+def key_labels(pts: np.ndarray, W: np.ndarray, o: np.ndarray, section: np.ndarray) -> np.ndarray:
+    """Label of the part with the smallest :func:`dancestream.model.shape.section_key`."""
+    k = np.stack([shp.section_key(pts, W[i], o[i], section[i]) for i in range(len(W))], axis=1)
+    return (np.argmin(k, axis=1) + 1).astype(np.uint8)
 
 
 def section_labels(pts: np.ndarray, W: np.ndarray, o: np.ndarray, section: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -27,21 +27,49 @@ def project_camera_coords(camera, xc: np.ndarray, yc: np.ndarray, zc: np.ndarray
         Camera-frame coordinates (any equal shapes; float64).
     """
     k1, k2, p1, p2, k3 = (float(d) for d in camera.dist)
-    fx, fy, cx, cy = camera.K[0, 0], camera.K[1, 1], camera.K[0, 2], camera.K[1, 2]
+    fx, fy, cx, cy = (float(camera.K[a, b]) for a, b in ((0, 0), (1, 1), (0, 2), (1, 2)))
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.where(zc > 1e-9, 1.0 / zc, np.nan)
+        inv = np.divide(1.0, zc)
+    inv[~(zc > 1e-9)] = np.nan
     x = xc * inv
-    y = yc * inv
+    y = np.multiply(yc, inv, out=inv)
     if k1 == k2 == p1 == p2 == k3 == 0.0:
-        return fx * x + cx, fy * y + cy
+        x *= fx
+        x += cx
+        y *= fy
+        y += cy
+        return x, y
+    # in place, same operation order as OpenCV's projectPoints (for equal rounding)
     x2 = x * x
     y2 = y * y
     r2 = x2 + y2
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xy2 = 2.0 * x * y
-    xd = x * radial + p1 * xy2 + p2 * (r2 + 2.0 * x2)
-    yd = y * radial + p1 * (r2 + 2.0 * y2) + p2 * xy2
-    return fx * xd + cx, fy * yd + cy
+    radial = r2 * k3
+    radial += k2
+    radial *= r2
+    radial += k1
+    radial *= r2
+    radial += 1.0
+    xy2 = x * y
+    xy2 *= 2.0
+    xd = x * radial
+    t = np.multiply(xy2, p1)
+    xd += t
+    np.multiply(x2, 2.0, out=t)
+    t += r2
+    t *= p2
+    xd += t
+    yd = np.multiply(y, radial, out=radial)
+    np.multiply(y2, 2.0, out=t)
+    t += r2
+    t *= p1
+    yd += t
+    np.multiply(xy2, p2, out=t)
+    yd += t
+    xd *= fx
+    xd += cx
+    yd *= fy
+    yd += cy
+    return xd, yd
 
 
 def _rotation(camera) -> np.ndarray:
@@ -67,27 +95,3 @@ def pixel_of(camera, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     flat = np.full(np.shape(u), OUTSIDE, dtype=np.int32)
     flat[inside] = (row[inside] * camera.width + col[inside]).astype(np.int32)
     return flat
-
-
-def grid_camera_coords(camera, grid, ijk: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Camera-frame coordinates of voxel centres with integer indices ``ijk`` (``(..., 3)``).
-
-    Uses per-axis tables so no ``(N, 3)`` float array of world points is formed.
-    """
-    R = _rotation(camera)
-    out = []
-    for r in range(3):
-        acc = np.full(ijk.shape[:-1], camera.T[r], dtype=np.float64)
-        for a in range(3):
-            table = R[r, a] * grid.axis(a)
-            # indices past the grid (padding) are clamped; callers mask them out
-            acc += table[np.minimum(ijk[..., a], len(table) - 1)]
-        out.append(acc)
-    return out[0], out[1], out[2]
-
-
-def voxel_pixels(camera, grid, ijk: np.ndarray) -> np.ndarray:
-    """Flat pixel index (int32, ``OUTSIDE`` off-image or behind) of voxel centres ``ijk``."""
-    xc, yc, zc = grid_camera_coords(camera, grid, ijk)
-    u, v = project_camera_coords(camera, xc, yc, zc)
-    return pixel_of(camera, u, v)

@@ -1,0 +1,359 @@
+"""Colour of the surface voxels: per camera the voxels it really sees, closest-to-mean candidate.
+
+Surface voxels are occupied voxels with an empty 6-neighbour (outside the grid counts as empty).
+A camera *sees* a surface voxel when the voxel's depth is within ``depth_tolerance`` of the
+nearest surface voxel at the pixel of its centre, in a z-buffer where every voxel covers the
+2x2 pixels around its projection (so voxels behind cannot slip through pixels no front voxel
+centre hits). The seen pixels' colours are the candidates, except pixels on the silhouette
+border (within ``border`` pixels of the outline: mixed with the backdrop) and pixels whose
+chroma is within ``background_distance`` of the background's, scaled for shadow or exposure
+(the backdrop seen through a loose hull, or the shadowed floor inside a silhouette). Colours are
+exposure-balanced per camera (gains from the backgrounds and from each frame's backdrop), and
+the candidate closest to the candidates' mean is kept (the published rule). A voxel no camera
+sees within the tolerance takes the least-occluded camera's candidate (within
+``fallback_tolerance``); one with no usable candidate at all takes the colour of the nearest
+coloured surface voxel (``fill``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from dancestream.engine.stage import Context, FrameStage, Var
+from dancestream.errors import GraphError
+from dancestream.stages.projection import _rotation, project_camera_coords
+
+#: BT.601 full-range YCrCb (what cv2.COLOR_RGB2YCrCb computes), rows Y, Cr, Cb
+_YCRCB = np.array([[0.299, 0.587, 0.114], [0.5, -0.418688, -0.081312], [-0.168736, -0.331264, 0.5]], np.float32)
+
+
+@dataclass
+class ColourStatic:
+    """Per-take constants of the colour stage."""
+
+    cameras: list  # Camera objects (intrinsics, distortion)
+    rotations: list[np.ndarray]  # per camera R as rebuilt from its Rodrigues vector (as OpenCV)
+    lo: np.ndarray  # grid origin (3,)
+    voxel: float
+    background_crcb: np.ndarray  # (C, 2, H*W) float32
+    background_luma: np.ndarray  # (C, H*W) float32
+    gain: np.ndarray  # (C, 3) float32 per-camera colour gains (1 without balancing)
+    depth_tolerance: float
+    fallback_tolerance: float
+    border: int
+    background_distance: float
+    balance: bool
+    fill: bool = True
+
+
+def surface(occupancy: np.ndarray) -> np.ndarray:
+    """Occupied voxels with at least one empty 6-neighbour (outside the grid is empty)."""
+    occ = np.asarray(occupancy, dtype=bool)
+    out = np.zeros_like(occ)
+    box = _bbox(occ)
+    if box is None:
+        return out
+    sl = tuple(slice(a, b) for a, b in box)
+    out[sl] = _surface_box(occ[sl])
+    return out
+
+
+def _bbox(occ: np.ndarray) -> list[tuple[int, int]] | None:
+    xs = np.flatnonzero(occ.any(axis=(1, 2)))
+    if len(xs) == 0:
+        return None
+    sub = occ[xs[0]: xs[-1] + 1]
+    ys = np.flatnonzero(sub.any(axis=(0, 2)))
+    zs = np.flatnonzero(sub.any(axis=(0, 1)))
+    return [(int(xs[0]), int(xs[-1]) + 1), (int(ys[0]), int(ys[-1]) + 1), (int(zs[0]), int(zs[-1]) + 1)]
+
+
+def _surface_box(occ: np.ndarray, padded: np.ndarray | None = None) -> np.ndarray:
+    p = np.pad(occ, 1) if padded is None else padded
+    inner = p[:-2, 1:-1, 1:-1] & p[2:, 1:-1, 1:-1]
+    inner &= p[1:-1, :-2, 1:-1]
+    inner &= p[1:-1, 2:, 1:-1]
+    inner &= p[1:-1, 1:-1, :-2]
+    inner &= p[1:-1, 1:-1, 2:]
+    return occ & ~inner
+
+
+def background_gains(background: np.ndarray) -> np.ndarray:
+    """Per-camera RGB gains ``(C, 3)`` that bring each camera's backdrop to the cameras' median.
+
+    The backdrop is one material seen by all cameras, so differences in its median colour are
+    differences in exposure / white balance.
+    """
+    med = np.median(background.reshape(len(background), -1, 3).astype(np.float32), axis=1)
+    ref = np.median(med, axis=0)
+    return (ref[None, :] / np.maximum(med, 1.0)).astype(np.float32)
+
+
+def _crcb(rgb: np.ndarray) -> np.ndarray:
+    """``(..., 2)`` Cr, Cb (offset removed) of float RGB ``(..., 3)``."""
+    return rgb @ _YCRCB[1:].T
+
+
+def backdrop_like(rgb: np.ndarray, background_crcb: np.ndarray, distance: float,
+                  scale: tuple[float, float] = (0.3, 1.15)) -> np.ndarray:
+    """Colours ``(n, 3)`` whose (Cr, Cb) lie within ``distance`` of the backdrop's chroma
+    (``(2, n)``) scaled by a factor in ``scale`` (the backdrop lit, in shadow or under another
+    exposure)."""
+    r, g, b = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    cr = 0.5 * r - 0.418688 * g - 0.081312 * b
+    cb = -0.168736 * r - 0.331264 * g + 0.5 * b
+    br, bb = background_crcb[0], background_crcb[1]
+    n2 = np.maximum(br * br + bb * bb, 1.0)
+    k = np.clip((cr * br + cb * bb) / n2, *scale)
+    er, eb = cr - k * br, cb - k * bb
+    return er * er + eb * eb < distance * distance
+
+
+def make_static(cameras: list, grid, background: np.ndarray, depth_tolerance: float = 0.03,
+                fallback_tolerance: float = 0.1, border: int = 1, background_distance: float = 12.0,
+                balance: bool = True, fill: bool = True) -> ColourStatic:
+    """Precompute the colour stage's per-take tables."""
+    C = len(cameras)
+    bg = background.reshape(C, -1, 3).astype(np.float32)
+    gain = background_gains(background) if balance else np.ones((C, 3), np.float32)
+    return ColourStatic(list(cameras), [_rotation(c) for c in cameras], np.asarray(grid.lo, np.float64),
+                        float(grid.voxel), np.ascontiguousarray(_crcb(bg).transpose(0, 2, 1)),
+                        bg @ _YCRCB[0], gain, float(depth_tolerance),
+                        max(float(fallback_tolerance), float(depth_tolerance)), int(border), float(background_distance),
+                        bool(balance), bool(fill))
+
+
+def _frame_gains(images: np.ndarray, masks: np.ndarray, static: "ColourStatic") -> np.ndarray:
+    """Exposure of each camera's frame relative to its background image, from the backdrop outside
+    the silhouette (a 1-in-16 sample; the upper quartile of the ratios, since shadows only darken)."""
+    C, H, W = masks.shape
+    y = images[:, ::4, ::4].reshape(C, -1, 3).astype(np.float32) @ _YCRCB[0]
+    yb = static.background_luma.reshape(C, H, W)[:, ::4, ::4].reshape(C, -1)
+    keep = ~masks[:, ::4, ::4].reshape(C, -1) & (yb > 20)
+    out = np.ones(C, np.float32)
+    for c in range(C):
+        r = y[c][keep[c]] / yb[c][keep[c]]
+        if len(r) >= 50:
+            q = (3 * len(r)) // 4
+            out[c] = np.clip(np.partition(r, q)[q], 0.25, 4.0)
+    return out
+
+
+_SPLAT = np.ones((2, 2), np.uint8)
+
+
+def depth_slack(u: np.ndarray, v: np.ndarray, depth: np.ndarray, height: int,
+                width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """How far behind the nearest surface each projected voxel is, from a splatted z-buffer.
+
+    Each voxel writes its depth to the 2x2 pixels around its projection (so a surface leaves no
+    holes for voxels behind it to show through); a voxel's slack is its depth minus the nearest
+    depth at the pixel of its centre (0 for the front voxel).
+
+    Returns
+    -------
+    idx : (n,) int
+        Voxels whose centre projects inside the image.
+    pixels : (n,) int
+        Flat pixel index of their centres.
+    slack : (n,) float32
+        Metres behind the nearest voxel at that pixel.
+    """
+    with np.errstate(invalid="ignore"):
+        fu, fv = np.floor(u), np.floor(v)
+        ok = (fu >= -1) & (fu < width) & (fv >= -1) & (fv < height)
+    idx = np.flatnonzero(ok)
+    c0 = fu[idx].astype(np.int32)
+    r0 = fv[idx].astype(np.int32)
+    d = depth[idx]
+    w2 = width + 2
+    zbuf = np.full((height + 2) * w2, np.inf, dtype=np.float32)
+    np.minimum.at(zbuf, (r0 + 1) * w2 + (c0 + 1), d)
+    # the 2x2 splat: pixel (r, c) takes the nearest voxel whose floor position is (r-1..r, c-1..c)
+    zbuf = cv2.erode(zbuf.reshape(height + 2, w2), _SPLAT, anchor=(1, 1), borderType=cv2.BORDER_CONSTANT,
+                     borderValue=np.inf).reshape(-1)
+    col = c0 + (u[idx] - c0 >= 0.5)
+    row = r0 + (v[idx] - r0 >= 0.5)
+    inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
+    idx, row, col, d = idx[inside], row[inside], col[inside], d[inside]
+    slack = d - zbuf[(row + 1) * w2 + (col + 1)]
+    return idx, row * width + col, slack
+
+
+def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
+                   static: ColourStatic) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+    """Colours of the surface voxels of one frame.
+
+    Parameters
+    ----------
+    images : (C, H, W, 3) uint8 RGB
+    masks : (C, H, W) bool
+        Silhouettes.
+    occupancy : (X, Y, Z) bool
+    static : ColourStatic
+
+    Returns
+    -------
+    rgb : (X, Y, Z, 3) uint8
+        Colour of each surface voxel, 0 elsewhere.
+    surf : (X, Y, Z) bool
+        Surface voxels.
+    info : dict
+        ``n_surface``, ``uncoloured`` (surface voxels no camera sees usably: with ``fill`` they
+        take the colour of the nearest coloured surface voxel within 8 voxels, else stay black).
+    """
+    occ = np.asarray(occupancy, dtype=bool)
+    X, Y, Z = occ.shape
+    rgb = np.zeros((X, Y, Z, 3), dtype=np.uint8)
+    surf = np.zeros_like(occ)
+    box = _bbox(occ)
+    if box is None:
+        return rgb, surf, {"n_surface": 0, "uncoloured": 0}
+    sl = tuple(slice(a, b) for a, b in box)
+    padded = np.pad(occ[sl], 1)
+    sb = _surface_box(occ[sl], padded)
+    surf[sl] = sb
+    bshape = sb.shape
+    i, j, k = np.unravel_index(np.flatnonzero(sb), bshape)
+    ijk = np.column_stack([i + box[0][0], j + box[1][0], k + box[2][0]])
+    flat = (ijk[:, 0] * Y + ijk[:, 1]) * Z + ijk[:, 2]
+    N, C = len(ijk), len(static.cameras)
+    H, W = images.shape[1:3]
+    world = (static.lo + (ijk + 0.5) * static.voxel).astype(np.float32)  # (N, 3); colour needs no exactness
+    wx, wy, wz = (np.ascontiguousarray(world[:, a]) for a in range(3))
+    bkernel = np.ones((2 * static.border + 1,) * 2, np.uint8)
+    frame_gains = _frame_gains(images, masks, static) if static.balance else np.ones(C, np.float32)
+    # candidates as (voxel, camera) pairs; per-camera tables are (C, N) so reductions over the
+    # cameras run along contiguous rows
+    pair_vox, pair_col = [], []
+    slack = np.full((C, N), np.inf, dtype=np.float32)
+    pair_of = np.full((C, N), -1, dtype=np.int64)
+    offset = 0
+    for c, cam in enumerate(static.cameras):
+        R = static.rotations[c].astype(np.float32)
+        T = cam.T.astype(np.float32)
+        xc = wx * R[0, 0] + wy * R[0, 1] + wz * R[0, 2] + T[0]
+        yc = wx * R[1, 0] + wy * R[1, 1] + wz * R[1, 2] + T[1]
+        zc = wx * R[2, 0] + wy * R[2, 1] + wz * R[2, 2] + T[2]
+        u, v = project_camera_coords(cam, xc, yc, zc)
+        seen, p, sl_ = depth_slack(u, v, zc, H, W)
+        m8 = masks[c].view(np.uint8) if masks.dtype == bool else masks[c].astype(np.uint8)
+        if static.border > 0:
+            m8 = cv2.erode(m8, bkernel, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        ok = (m8.reshape(-1)[p] > 0) & (sl_ <= static.fallback_tolerance)
+        seen, p, sl_ = seen[ok], p[ok], sl_[ok]
+        col = images[c].reshape(-1, 3)[p].astype(np.float32)
+        if static.background_distance > 0:
+            fg = ~backdrop_like(col, static.background_crcb[c][:, p], static.background_distance)
+            seen, col, sl_ = seen[fg], col[fg], sl_[fg]
+        pair_vox.append(seen)
+        pair_col.append(col * (static.gain[c] / frame_gains[c]))
+        slack[c, seen] = sl_
+        pair_of[c, seen] = offset + np.arange(len(seen))
+        offset += len(seen)
+    valid = slack <= static.depth_tolerance
+    # voxels no camera sees within the tolerance: the least occluded camera's candidate
+    lone = np.flatnonzero(~valid.any(axis=0))
+    if len(lone):
+        pick = np.argmin(slack[:, lone], axis=0)
+        valid[pick, lone] = np.isfinite(slack[pick, lone])
+    vox = np.concatenate(pair_vox)
+    cols = np.concatenate(pair_col).reshape(-1, 3)
+    cams_of = np.repeat(np.arange(C), [len(x) for x in pair_vox])
+    use = np.flatnonzero(valid[cams_of, vox])
+    vox_u = vox[use]
+    n = np.bincount(vox_u, minlength=N)
+    ninv = (1.0 / np.maximum(n, 1)).astype(np.float32)
+    d2 = np.zeros(len(use), dtype=np.float32)
+    for ch in range(3):
+        x = cols[use, ch]
+        mean = np.bincount(vox_u, weights=x, minlength=N).astype(np.float32) * ninv
+        e = x - mean[vox_u]
+        d2 += e * e
+    dist = np.full((C, N), np.inf, dtype=np.float32)
+    dist[cams_of[use], vox_u] = d2
+    best = pair_of[np.argmin(dist, axis=0), np.arange(N)]
+    coloured = n > 0
+    out = np.zeros((N, 3), dtype=np.uint8)
+    out[coloured] = np.clip(np.rint(cols[best[coloured]]), 0, 255).astype(np.uint8)
+    lone = ~coloured
+    if static.fill and lone.any() and coloured.any():
+        # surface voxels no camera sees usably take the colour of the nearest coloured one
+        tree = cKDTree(ijk[coloured].astype(np.float32), balanced_tree=False, compact_nodes=False)
+        d, near = tree.query(ijk[lone].astype(np.float32), k=1, eps=1.0, distance_upper_bound=8.0)
+        got = np.isfinite(d)
+        out[np.flatnonzero(lone)[got]] = out[coloured][near[got]]
+    rgb.reshape(-1, 3)[flat] = out
+    n = n.astype(int)
+    return rgb, surf, {"n_surface": int(N), "uncoloured": int((n == 0).sum())}
+
+
+def _number(name: str, v: Any, lo: float, hi: float) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
+        raise GraphError(f"colour.closest_to_mean: {name} must be a number in [{lo}, {hi}], got {v!r}")
+    return float(v)
+
+
+class ClosestToMeanColour(FrameStage):
+    """``colour.closest_to_mean``: colours of the surface voxels (the published rule, guarded).
+
+    Parameters
+    ----------
+    depth_tolerance : float
+        Metres behind the nearest surface voxel of a pixel's neighbourhood still seen (0.02).
+    border : int
+        Pixels along the silhouette outline whose colours are not used (1).
+    background_distance : float
+        Candidates whose (Cr, Cb) is closer than this to the background's are dropped (12; 0: off).
+    balance : bool
+        Balance camera exposures (per-camera gains from the backgrounds, per-frame exposure).
+    fill : bool
+        Give surface voxels no camera sees usably the colour of a nearby coloured one (True).
+    """
+
+    name = "colour.closest_to_mean"
+    inputs = ("frames/image", "silhouettes/mask", "hull/occupancy")
+    version = "1"
+
+    def __init__(self, **params: Any) -> None:
+        known = {"depth_tolerance", "border", "background_distance", "balance", "fill"}
+        bad = set(params) - known
+        if bad:
+            raise GraphError(f"colour.closest_to_mean: unknown parameter(s) {sorted(bad)}; known: {sorted(known)}")
+        p = {
+            "depth_tolerance": _number("depth_tolerance", params.get("depth_tolerance", 0.02), 0.0, 1.0),
+            "background_distance": _number("background_distance", params.get("background_distance", 12.0), 0.0, 255.0),
+        }
+        border = params.get("border", 1)
+        if isinstance(border, bool) or not isinstance(border, int) or not 0 <= border <= 10:
+            raise GraphError(f"colour.closest_to_mean: border must be an integer in [0, 10], got {border!r}")
+        balance = params.get("balance", True)
+        if not isinstance(balance, bool):
+            raise GraphError(f"colour.closest_to_mean: balance must be true or false, got {balance!r}")
+        fill = params.get("fill", True)
+        if not isinstance(fill, bool):
+            raise GraphError(f"colour.closest_to_mean: fill must be true or false, got {fill!r}")
+        p.update(border=border, balance=balance, fill=fill)
+        super().__init__(**p)
+
+    def outputs(self, ctx: Context) -> dict[str, Var]:
+        return {
+            "colour/rgb": Var(("x", "y", "z", "channel"), "uint8",
+                              attrs={"long_name": "surface voxel colour", "units": "1",
+                                     "description": "RGB of surface voxels (0 elsewhere)"}),
+            "colour/surface": Var(("x", "y", "z"), "bool",
+                                  attrs={"long_name": "surface voxels", "units": "1",
+                                         "description": "occupied voxels with an empty 6-neighbour"}),
+        }
+
+    def setup(self, ctx: Context) -> ColourStatic:
+        return make_static(ctx.cameras, ctx.grid, ctx.background, **self.params)
+
+    def compute(self, static: ColourStatic, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        rgb, surf, _ = colour_surface(np.asarray(inputs["frames/image"]), np.asarray(inputs["silhouettes/mask"], bool),
+                                      np.asarray(inputs["hull/occupancy"], bool), static)
+        return {"colour/rgb": rgb, "colour/surface": surf}

@@ -1,0 +1,410 @@
+"""The fold stage: frame-0 model, then labels and pose frame by frame.
+
+``EllipsoidTracker(recover=False)`` is the published method (METHOD.md): provisional labels by
+nearest neighbour from t-1 with skin regions forced, connectivity clean-up and the volume step;
+tree-ordered ellipsoid-count pose search; final labels by Mahalanobis distance.
+
+``EllipsoidTracker(recover=True)`` (default) fits the whole skeleton to the hull at once with the
+previous pose as a prior (no labels feed on themselves), skin anchors tracked by position, size
+and colour, and re-seeds parts whose fit degrades; labels then follow from the fitted pose.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from dancestream.engine.stage import Context, FoldStage, Var
+from dancestream.errors import DanceError
+from dancestream.model import kinematics as kin
+from dancestream.model import shape as shp
+from dancestream.model.body import ANCHOR_PART, ANCHORS, BodyModel, model_from_labels
+from dancestream.model.skeleton import JOINTS, PARTS, label_attrs
+from dancestream.stages import fitting as ft
+from dancestream.stages import init as ini
+from dancestream.stages import labelling as lb
+from dancestream.stages import skin as sk
+
+P = len(PARTS)
+_POOL: Any = None
+
+
+def single_thread():
+    """Context limiting BLAS to one thread: the fold's small matrix products are slower, not
+    faster, with several threads on a busy machine (threadpoolctl when installed)."""
+    global _POOL
+    try:
+        from threadpoolctl import ThreadpoolController
+    except ImportError:  # pragma: no cover - optional
+        import contextlib
+
+        return contextlib.nullcontext()
+    if _POOL is None:
+        _POOL = ThreadpoolController()
+    return _POOL.limit(limits=1, user_api="blas")
+
+
+@dataclass
+class TrackerStatic:
+    """What ``setup`` precomputes (picklable)."""
+
+    grid: Any
+    joints_t0: np.ndarray | None
+    init: str
+    recover: bool
+    fit: ft.FitParams
+    coarse: int
+    velocity: float = 0.6
+    reacquire: bool = False
+    feet: bool = True
+
+
+def _frame_inputs(grid, inputs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    occ = np.asarray(inputs["hull/occupancy"], dtype=bool)
+    idx = lb.occupied_voxels(occ)
+    if len(idx) < 100:
+        raise DanceError(f"the hull has only {len(idx)} voxels: no body to track")
+    return idx, grid.centres(idx)
+
+
+def _dense(grid, idx: np.ndarray, values: np.ndarray) -> np.ndarray:
+    out = np.zeros(grid.shape, dtype=np.uint8)
+    out[idx[:, 0], idx[:, 1], idx[:, 2]] = values
+    return out
+
+
+def fit_scores(model: BodyModel, W: np.ndarray, o: np.ndarray, pts: np.ndarray, labels: np.ndarray, stride: int = 1) -> np.ndarray:
+    """Share of each part's voxels inside its 2-sigma ellipsoid (eq. 3); NaN for empty parts.
+
+    ``stride`` > 1 estimates it from every ``stride``-th voxel."""
+    pts, labels = pts[::stride], labels[::stride]
+    g_w, R_w = model.ellipsoids(W, o)
+    out = np.full(P, np.nan)
+    order = np.argsort(labels, kind="stable")
+    starts = np.searchsorted(labels[order], np.arange(1, P + 2))
+    for i in range(P):
+        sel = pts[order[starts[i] : starts[i + 1]]]
+        if len(sel):
+            out[i] = shp.inside_ellipsoid(sel, g_w[i], R_w[i], model.shape_variance[i]).mean()
+    return out
+
+
+def anchor_positions(model: BodyModel, W: np.ndarray, o: np.ndarray) -> np.ndarray:
+    """Model positions ``(3, 3)`` of the skin anchors for frames ``(W, o)`` (NaN when unknown)."""
+    return np.array([o[i] + W[i] @ model.skin_offset[i] for i in ANCHOR_PART])
+
+
+def frame0_anchors(regions: sk.SkinRegions, idx: np.ndarray, labels: np.ndarray, grid, joints: np.ndarray) -> np.ndarray:
+    """Region index of each anchor at frame 0: the largest skin region mostly labelled with the
+    anchor's part, nearest the head centre (face) or the wrist (hands); -1 when none."""
+    out = np.full(len(ANCHORS), -1, dtype=np.int64)
+    if len(regions.size) == 0:
+        return out
+    shape = grid.shape
+    flat = np.ravel_multi_index(idx.T, shape)
+    order = np.argsort(flat, kind="stable")
+    ref = {
+        "face": 0.5 * (joints[JOINTS.index("head_top")] + joints[JOINTS.index("neck")]),
+        "r_hand": joints[JOINTS.index("r_wrist")],
+        "l_hand": joints[JOINTS.index("l_wrist")],
+    }
+    for k, a in enumerate(ANCHORS):
+        best, best_d = -1, np.inf
+        for r, vox in enumerate(regions.voxels):
+            f = np.ravel_multi_index(vox.T, shape)
+            pos = np.minimum(np.searchsorted(flat[order], f), len(order) - 1)
+            hit = flat[order][pos] == f
+            lab = labels[order][pos[hit]]
+            if len(lab) == 0 or np.mean(lab == ANCHOR_PART[k] + 1) < 0.5:
+                continue
+            d = np.linalg.norm(regions.centroid[r] - ref[a])
+            if d < best_d and d < 0.25 and r not in out:
+                best, best_d = r, d
+        out[k] = best
+    return out
+
+
+class EllipsoidTracker(FoldStage):
+    """Body-part labelling and pose tracking (fold).
+
+    Parameters
+    ----------
+    init : {"auto", "joints"} or None
+        Frame-0 joints from ``init/joints_t0.json`` ("joints") or found from the hull ("auto");
+        default: joints when the take has them.
+    recover : bool
+        True (default): articulated fit with re-seeding; False: the published method.
+    coarse : int
+        Block size (voxels) of the points used by the articulated fit (default: about 4 cm).
+    velocity : float
+        Damping of the constant-velocity prediction (0: start from the previous pose).
+    feet : bool
+        Use the feet (the two blobs near the floor) as anchors of the shins.
+    reacquire : bool
+        Search lost skin anchors far from their prediction (by size and colour); off by
+        default: skin-coloured cloth is then taken for hands too often.
+    fit : dict
+        Overrides of :class:`dancestream.stages.fitting.FitParams`.
+    """
+
+    name = "track.ellipsoids"
+    inputs = ("hull/occupancy", "colour/rgb", "colour/surface")
+    version = "1"
+
+    def outputs(self, ctx: Context) -> dict[str, Var]:
+        lab = dict(label_attrs())
+        an = {"anchor": len(ANCHORS)}
+        return {
+            "labels/provisional": Var(("x", "y", "z"), "uint8", attrs={**lab, "long_name": "provisional part label"}),
+            "labels/part": Var(("x", "y", "z"), "uint8", attrs=lab),
+            "pose/joint_position": Var(("joint", "xyz"), "float64", attrs={"units": "m"}),
+            "pose/joint_angle": Var(("part", "xyz"), "float64", attrs={"units": "rad", "long_name": "rotation vector relative to the parent"}),
+            "pose/fit_score": Var(("part",), "float64", attrs={"long_name": "share of the part's voxels inside its 2-sigma ellipsoid"}),
+            "pose/skin_position": Var(("anchor", "xyz"), "float64", attrs={"units": "m", "anchors": " ".join(ANCHORS)}, sizes=an),
+            "pose/skin_size": Var(("anchor",), "float64", attrs={"units": "voxels"}, sizes=an),
+            "pose/reseeded": Var(("part",), "uint8", attrs={"long_name": "1 where the part was re-seeded this frame"}),
+            "pose/angle_velocity": Var(("part", "xyz"), "float64", attrs={"units": "rad/frame", "long_name": "joint rotation since the previous frame (in the joint's frame)"}),
+            "pose/root_velocity": Var(("xyz",), "float64", attrs={"units": "m/frame"}),
+        }
+
+    def static_outputs(self, ctx: Context) -> dict[str, Var]:
+        return {
+            f"model/{k}": Var(dims, "float64", sizes=sizes) for k, (dims, sizes) in BodyModel.store_dims().items()
+        }
+
+    def setup(self, ctx: Context) -> TrackerStatic:
+        mode = self.params.get("init")
+        if mode is None:
+            mode = "joints" if ctx.joints_t0 is not None else "auto"
+        if mode not in ("auto", "joints"):
+            raise DanceError(f"track.ellipsoids: init must be 'auto' or 'joints', got {mode!r}")
+        if mode == "joints" and ctx.joints_t0 is None:
+            raise DanceError("track.ellipsoids: init='joints' but the take has no init/joints_t0.json")
+        j0 = None if ctx.joints_t0 is None else ini.joints_array(ctx.joints_t0)
+        fit = replace(ft.FitParams(), **dict(self.params.get("fit", {})))
+        coarse = self.params.get("coarse") or max(1, int(round(0.04 / ctx.grid.voxel)))
+        return TrackerStatic(ctx.grid, j0, mode, bool(self.params.get("recover", True)), fit, int(coarse),
+                             float(self.params.get("velocity", 0.6)), bool(self.params.get("reacquire", False)),
+                             bool(self.params.get("feet", True)))
+
+    # ------------------------------------------------------------------------------------ frame 0
+    def init(self, static: TrackerStatic, inputs: dict[str, np.ndarray]) -> tuple[dict, dict]:
+        grid = static.grid
+        idx, pts = _frame_inputs(grid, inputs)
+        regions = sk.skin_regions(inputs["colour/surface"], inputs["colour/rgb"], grid, occupied=idx)
+        if static.init == "joints":
+            joints = static.joints_t0
+        else:
+            from dancestream.stages.autoinit import auto_joints
+
+            joints = auto_joints(idx, pts, regions, grid)
+        labels, _ = ini.label_frame0(idx, pts, joints)
+        model, ang, root = model_from_labels(joints, pts, labels)
+        model.core = ini.core_sections(pts, labels, joints)
+        model.extra_core, model.extra_axes, model.extra_offset = ini.foot_cores(pts, labels, joints)
+        model.foot_anchor, model.slab_top = ini.foot_anchors0(pts, labels, joints)
+        cpts, cw, _ = coarse_with_inverse(idx, pts, static.coarse)
+        model.core, model.extra_core = ft.calibrate_sections(model, cpts, cw, ang, root, static.fit)
+        W, o = model.frames(ang, root)
+        part0, dist0, _ = ft.assign(cpts, W, o, model)
+        model.core_weight = ft.inlier_weight(part0, dist0, cw, static.fit.cutoff)
+        pick = frame0_anchors(regions, idx, labels, grid, joints)
+        skin_pos = np.full((len(ANCHORS), 3), np.nan)
+        skin_size = np.zeros(len(ANCHORS))
+        for k, r in enumerate(pick):
+            if r < 0:
+                continue
+            i = ANCHOR_PART[k]
+            model.skin_offset[i] = W[i].T @ (regions.centroid[r] - o[i])
+            model.skin_size[i] = regions.size[r]
+            model.skin_colour[i] = regions.colour[r]
+            skin_pos[k], skin_size[k] = regions.centroid[r], regions.size[r]
+        dense = _dense(grid, idx, labels)
+        out = {
+            "labels/provisional": dense,
+            "labels/part": dense.copy(),
+            "pose/joint_position": kin.joints_from_frames(W, o, model.bone_length),
+            "pose/joint_angle": ang,
+            "pose/fit_score": fit_scores(model, W, o, pts, labels),
+            "pose/skin_position": skin_pos,
+            "pose/skin_size": skin_size,
+            "pose/reseeded": np.zeros(P, dtype=np.uint8),
+            "pose/angle_velocity": np.zeros((P, 3)),
+            "pose/root_velocity": np.zeros(3),
+        }
+        return model.to_store(), out
+
+    # ---------------------------------------------------------------------------------- frame t
+    def step(self, static: TrackerStatic, model: dict, prev: dict, inputs: dict) -> dict:
+        m = BodyModel.from_store(model)
+        with single_thread():
+            if static.recover:
+                return self._step_recover(static, m, prev, inputs)
+            return self._step_published(static, m, prev, inputs)
+
+    def _step_published(self, static: TrackerStatic, m: BodyModel, prev: dict, inputs: dict) -> dict:
+        grid = static.grid
+        idx, pts = _frame_inputs(grid, inputs)
+        box = lb.Box(idx)
+        prev_lab = np.asarray(prev["labels/part"])
+        prev_idx = lb.occupied_voxels(prev_lab > 0)
+        prov = lb.nearest_labels(prev_idx, prev_lab[prev_idx[:, 0], prev_idx[:, 1], prev_idx[:, 2]], idx, grid.shape)
+        # face and hands forced from the skin regions nearest their t-1 positions
+        regions = sk.skin_regions(inputs["colour/surface"], inputs["colour/rgb"], grid, occupied=idx)
+        pick = sk.track_nearest(regions, np.asarray(prev["pose/skin_position"]))
+        fixed = np.zeros(len(idx), dtype=bool)
+        skin_pos = np.full((len(ANCHORS), 3), np.nan)
+        skin_size = np.zeros(len(ANCHORS))
+        for k, r in enumerate(pick):
+            if r < 0:
+                continue
+            mask = sk.region_voxels_mask(box, regions.voxels[r])
+            prov[mask] = ANCHOR_PART[k] + 1
+            fixed |= mask
+            skin_pos[k], skin_size[k] = regions.centroid[r], regions.size[r]
+        prov = lb.keep_largest(box, prov, fixed)
+        prov, _ = lb.volume_step(box, prov, m.volume_ratio, fixed)
+        ang, root = ft.fit_published(m, pts, prov, np.asarray(prev["pose/joint_angle"]), np.asarray(prev["pose/joint_position"])[0])
+        W, o = m.frames(ang, root)
+        g_w, R_w = m.ellipsoids(W, o)
+        final = lb.mahalanobis_labels(pts, g_w, R_w, m.shape_variance)
+        final = lb.keep_largest(box, final)
+        return {
+            "labels/provisional": _dense(grid, idx, prov),
+            "labels/part": _dense(grid, idx, final),
+            "pose/joint_position": kin.joints_from_frames(W, o, m.bone_length),
+            "pose/joint_angle": ang,
+            "pose/fit_score": fit_scores(m, W, o, pts, final),
+            "pose/skin_position": skin_pos,
+            "pose/skin_size": skin_size,
+            "pose/reseeded": np.zeros(P, dtype=np.uint8),
+            **velocities(np.asarray(prev["pose/joint_angle"]), np.asarray(prev["pose/joint_position"])[0], ang, root),
+        }
+
+    def _step_recover(self, static: TrackerStatic, m: BodyModel, prev: dict, inputs: dict) -> dict:
+        grid = static.grid
+        idx, pts = _frame_inputs(grid, inputs)
+        box = lb.Box(idx)
+        ang1 = np.asarray(prev["pose/joint_angle"], dtype=np.float64)
+        root1 = np.asarray(prev["pose/joint_position"], dtype=np.float64)[0]
+        # constant-velocity prediction (damped): the fit starts there and its prior is centred there
+        k = static.velocity
+        ang0 = kin.matrix_to_rotvec(kin.rotvec_to_matrix(ang1) @ kin.rotvec_to_matrix(k * np.asarray(prev["pose/angle_velocity"])))
+        root0 = root1 + k * np.asarray(prev["pose/root_velocity"])
+        W0, o0 = m.frames(ang0, root0)
+        # skin anchors: gate around the predicted positions, score size and colour
+        regions = sk.skin_regions(inputs["colour/surface"], inputs["colour/rgb"], grid, occupied=idx)
+        predicted = anchor_positions(m, W0, o0)
+        prev_skin = np.asarray(prev["pose/skin_position"])
+        predicted = np.where(np.isfinite(predicted), predicted, prev_skin)
+        size0 = np.array([m.skin_size[i] for i in ANCHOR_PART])
+        colour0 = np.array([m.skin_colour[i] for i in ANCHOR_PART])
+        pick = sk.track_robust(regions, predicted, size0, colour0)
+        if static.reacquire and np.any(pick < 0):
+            # a hand lost by the gate is searched within the arm's reach of its shoulder, by
+            # size and colour only (strict: skin-like cloth makes false hands)
+            used = set(pick[pick >= 0].tolist())
+            for k in np.flatnonzero(pick < 0):
+                i = ANCHOR_PART[k]
+                if kin.PARENT_INDEX[i] < 0 or not np.isfinite(size0[k]) or size0[k] <= 0:
+                    continue
+                a = kin.PARENT_INDEX[i]
+                reach = m.bone_length[a] + m.section[i, 1] + 0.05
+                best, best_c = -1, 2.5
+                for r in range(len(regions.size)):
+                    if r in used or np.linalg.norm(regions.centroid[r] - o0[a]) > reach:
+                        continue
+                    c = (np.log(regions.size[r] / size0[k]) / 0.4) ** 2 + (np.linalg.norm(regions.colour[r] - colour0[k]) / 20.0) ** 2
+                    if c < best_c:
+                        best, best_c = r, c
+                if best >= 0:
+                    pick[k] = best
+                    used.add(best)
+        anchors = np.full((len(ANCHORS), 3), np.nan)
+        skin_size = np.zeros(len(ANCHORS))
+        for k, r in enumerate(pick):
+            if r >= 0:
+                anchors[k], skin_size[k] = regions.centroid[r], regions.size[r]
+        # articulated fit on block-averaged hull points
+        cpts, cw, inv = coarse_with_inverse(idx, pts, static.coarse)
+        prov_c, _, _ = ft.assign(cpts, W0, o0, m)
+        feet = ini.feet_observed(pts, idx, m, W0, o0) if static.feet else None
+        ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, anchors, static.fit, feet=feet)
+        ang, root, info, whole = ft.reseed_body(m, cpts, cw, ang, root, info, anchors, static.fit, feet=feet)
+        ang, root, info, reseeded = ft.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, feet=feet)
+        if whole:
+            reseeded[:] = 1
+        W, o = m.frames(ang, root)
+        final = lb.key_labels_blocked(pts, inv, cpts, W, o, m.section, n_cand=2)
+        final = lb.keep_largest(box, final)
+        return {
+            "labels/provisional": _dense(grid, idx, (prov_c[inv] + 1).astype(np.uint8)),
+            "labels/part": _dense(grid, idx, final),
+            "pose/joint_position": kin.joints_from_frames(W, o, m.bone_length),
+            "pose/joint_angle": ang,
+            "pose/fit_score": fit_scores(m, W, o, pts, final, stride=4),
+            "pose/skin_position": anchors,
+            "pose/skin_size": skin_size,
+            "pose/reseeded": reseeded,
+            **velocities(ang1, root1, ang, root),
+        }
+
+
+def velocities(ang1: np.ndarray, root1: np.ndarray, ang: np.ndarray, root: np.ndarray) -> dict[str, np.ndarray]:
+    """Joint rotations (in each joint's frame) and root motion from frame t-1 to t."""
+    R1, R = kin.rotvec_to_matrix(ang1), kin.rotvec_to_matrix(ang)
+    return {
+        "pose/angle_velocity": kin.matrix_to_rotvec(np.einsum("pji,pjk->pik", R1, R)),
+        "pose/root_velocity": np.asarray(root, dtype=np.float64) - np.asarray(root1, dtype=np.float64),
+    }
+
+
+def coarse_with_inverse(idx: np.ndarray, pts: np.ndarray, factor: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Block-averaged points, their voxel counts, and the block of every voxel."""
+    key = idx // factor
+    flat = (key[:, 0] * 4096 + key[:, 1]) * 4096 + key[:, 2]
+    _, inv = np.unique(flat, return_inverse=True)
+    cnt = np.bincount(inv).astype(np.float64)
+    c = np.stack([np.bincount(inv, weights=pts[:, k]) for k in range(3)], axis=1) / cnt[:, None]
+    return c, cnt, inv
+
+
+def bench_fold(n_frames: int = 6, recover: bool = True, dilate: int = 3, voxel: float = 0.01, seed: int = 0) -> dict[str, float]:
+    """Time the fold on a capsule body (no take needed): init, then ``n_frames - 1`` steps.
+
+    The hull is the body dilated by ``dilate`` voxels (3 at 1 cm gives ~1.3e5 voxels, a loose
+    8-camera hull). Returns milliseconds per step (CPU time of this process and wall clock),
+    the init time and the mean number of hull voxels.
+    """
+    import time
+
+    from dancestream.grid import Grid
+    from dancestream.model import phantom
+
+    grid = Grid(voxel=voxel)
+    mot = phantom.phantom_motion(n_frames, seed=seed)
+    frames = []
+    for f in range(n_frames):
+        fr = phantom.phantom_frame(grid, mot[f], dilate=dilate)
+        fr.pop("truth")
+        frames.append(fr)
+    ctx = Context(cameras=[], grid=grid, background=np.zeros((1, 2, 2, 3), np.uint8), n_frames=n_frames, fps=30.0,
+                  joints_t0={k: mot[0][i] for i, k in enumerate(JOINTS)})
+    st = EllipsoidTracker(recover=recover)
+    static = st.setup(ctx)
+    t0 = time.perf_counter()
+    model, prev = st.init(static, frames[0])
+    t_init = time.perf_counter() - t0
+    cpu, wall = [], []
+    for fr in frames[1:]:
+        c, w = time.process_time(), time.perf_counter()
+        prev = st.step(static, model, prev, fr)
+        cpu.append(time.process_time() - c)
+        wall.append(time.perf_counter() - w)
+    return {
+        "step_ms_cpu": 1000 * float(np.mean(cpu)),
+        "step_ms_wall": 1000 * float(np.mean(wall)),
+        "init_s": t_init,
+        "voxels": float(np.mean([f["hull/occupancy"].sum() for f in frames])),
+    }

@@ -1,0 +1,198 @@
+"""colour.closest_to_mean: surface voxels, depth-tested visibility, guarded candidates."""
+from __future__ import annotations
+
+import pickle
+
+import cv2
+import numpy as np
+import pytest
+
+from dancestream.engine.stage import Context
+from dancestream.errors import GraphError
+from dancestream.grid import Grid
+from dancestream.stages.colour import ClosestToMeanColour, colour_surface, make_static, surface
+from dancestream.stages.hull import carve
+from dancestream.stages.hull_lut import build_lut
+from test_hull import ring_cameras, synthetic_hull
+
+GREEN = np.array([40, 150, 60], np.uint8)
+
+# balls (centre, radius); each is painted with 8 colours on wedges that are not symmetric about
+# the camera ring, so cameras on opposite sides of a voxel see different colours
+BALLS = [((0.0, 0.0, 1.0), 0.35), ((0.0, 0.0, 1.55), 0.15), ((0.3, 0.35, 0.7), 0.14)]
+PALETTE = np.array([(200, 40, 40), (40, 40, 200), (230, 200, 60), (120, 60, 160), (240, 240, 240), (20, 20, 20),
+                    (250, 130, 20), (20, 200, 220)], float)
+
+
+def true_colour(points: np.ndarray) -> np.ndarray:
+    """Colour of the ball surface nearest each point."""
+    best = np.full(len(points), np.inf)
+    col = np.zeros((len(points), 3))
+    for n, (c, r) in enumerate(BALLS):
+        d = np.abs(np.linalg.norm(points - c, axis=1) - r)
+        pick = d < best
+        q = points - c
+        code = (q[:, 0] > 0.3 * q[:, 1]).astype(int) + 2 * (q[:, 1] > 0.2 * q[:, 2]) + 4 * (q[:, 2] > 0.4 * q[:, 0])
+        col[pick] = PALETTE[(code[pick] + 3 * n) % 8]
+        best[pick] = d[pick]
+    return col
+
+
+def signed_distance(points: np.ndarray) -> np.ndarray:
+    return np.min([np.linalg.norm(points - np.asarray(c), axis=1) - r for c, r in BALLS], axis=0)
+
+
+def render(cameras, gains=None):
+    """Ray-traced images of the balls in front of a flat green backdrop, and their masks."""
+    imgs, masks = [], []
+    for n, cam in enumerate(cameras):
+        v, u = np.mgrid[0:cam.height, 0:cam.width]
+        d = cam.rays(np.column_stack([u.ravel(), v.ravel()]).astype(float))
+        o = cam.centre
+        t = np.full(len(d), np.inf)
+        for c, r in BALLS:
+            oc = o - np.asarray(c)
+            bq = d @ oc
+            disc = bq**2 - (oc @ oc - r * r)
+            hit = disc > 0
+            tt = np.where(hit, -bq - np.sqrt(np.maximum(disc, 0)), np.inf)
+            t = np.minimum(t, np.where(tt > 0, tt, np.inf))
+        fg = np.isfinite(t)
+        img = np.tile(GREEN, (len(d), 1)).astype(np.float64)
+        img[fg] = true_colour(o + d[fg] * t[fg, None])
+        if gains is not None:
+            img *= gains[n]
+        imgs.append(np.clip(img, 0, 255).astype(np.uint8).reshape(cam.height, cam.width, 3))
+        masks.append(fg.reshape(cam.height, cam.width))
+    return np.stack(imgs), np.stack(masks)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    cams = ring_cameras(8)
+    grid = Grid((-0.6, -0.6, 0.4), (0.6, 0.6, 1.8), 0.02)
+    imgs, masks = render(cams)
+    occ = carve(masks, build_lut(cams, grid))
+    bg = np.tile(GREEN, (8, 240, 320, 1))
+    return cams, grid, imgs, masks, occ, bg
+
+
+def colour_error(rgb, surf, grid, near: bool = True):
+    """Max-channel error of the coloured surface voxels (within a voxel of the true surface)."""
+    idx = np.argwhere(surf)
+    pts = grid.centres(idx)
+    got = rgb[surf].astype(float)
+    keep = got.any(axis=1)
+    if near:
+        keep &= np.abs(signed_distance(pts)) < grid.voxel
+    return np.abs(got - true_colour(pts)).max(axis=1)[keep]
+
+
+def test_surface_is_six_neighbour_shell():
+    occ = np.zeros((7, 7, 7), bool)
+    occ[1:6, 1:6, 1:6] = True
+    occ[0, 3, 3] = True  # touches the grid edge
+    s = surface(occ)
+    assert not s[3, 3, 3] and s[0, 3, 3] and s[1, 1, 1]
+    assert not s[1, 3, 3]  # covered by the voxel at the edge
+    assert s.sum() == 5**3 - 3**3 - 1 + 1
+    assert not surface(np.zeros((4, 4, 4), bool)).any()
+
+
+def test_colours_match_the_seen_surface(scene):
+    cams, grid, imgs, masks, occ, bg = scene
+    static = make_static(cams, grid, bg, fill=False)
+    rgb, surf, info = colour_surface(imgs, masks, occ, static)
+    assert np.array_equal(surf, surface(occ))
+    filled = colour_surface(imgs, masks, occ, make_static(cams, grid, bg))
+    assert filled[0][surf].any(axis=1).all() and np.array_equal(filled[0][rgb.any(axis=-1)], rgb[rgb.any(axis=-1)])
+    assert not rgb[~surf].any()
+    err = colour_error(rgb, surf, grid)
+    # uncoloured: surface voxels no camera sees (the balls' undersides; all cameras are above)
+    assert info["uncoloured"] < 0.08 * surf.sum()
+    assert np.mean(err < 30) > 0.92
+    # without the depth test, voxels take colours of surfaces in front of them: clearly worse
+    blind = make_static(cams, grid, bg, depth_tolerance=10.0, fallback_tolerance=10.0, fill=False)
+    rgb2, _, _ = colour_surface(imgs, masks, occ, blind)
+    assert np.mean(colour_error(rgb2, surf, grid) < 30) < np.mean(err < 30) - 0.15
+
+
+def test_exposure_balance_from_backgrounds(scene):
+    cams, grid, _, _, occ, _ = scene
+    gains = np.linspace(0.75, 1.25, 8)[:, None] * np.ones(3)
+    imgs, masks = render(cams, gains)
+    bg = np.stack([np.tile(np.clip(GREEN * g, 0, 255).astype(np.uint8), (240, 320, 1)) for g in gains])
+    bal = colour_surface(imgs, masks, occ, make_static(cams, grid, bg, balance=True))
+    raw = colour_surface(imgs, masks, occ, make_static(cams, grid, bg, balance=False))
+    e_bal = colour_error(bal[0], bal[1], grid)
+    e_raw = colour_error(raw[0], raw[1], grid)
+    assert np.mean(e_bal) < 0.8 * np.mean(e_raw)
+
+
+def greenish_share(rgb, surf, margin: int = 20) -> float:
+    """Share of surface voxels with G > max(R, B) + margin (the true colours never are)."""
+    c = rgb[surf].astype(int)
+    return float((c[:, 1] > np.maximum(c[:, 0], c[:, 2]) + margin).mean())
+
+
+def test_backdrop_candidates_dropped(scene):
+    # silhouettes 2 px too big (and the looser hull they carve): border pixels show the backdrop
+    cams, grid, imgs, masks, occ, bg = scene
+    big = np.stack([cv2.dilate(m.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0 for m in masks])
+    loose = carve(big, build_lut(cams, grid))
+    guarded = colour_surface(imgs, big, loose, make_static(cams, grid, bg))
+    unguarded = colour_surface(imgs, big, loose, make_static(cams, grid, bg, border=0, background_distance=0.0))
+    assert greenish_share(*guarded[:2]) < 0.005
+    assert greenish_share(*unguarded[:2]) > 0.02
+
+
+def test_stage_protocol_and_params(scene):
+    cams, grid, imgs, masks, occ, bg = scene
+    ctx = Context(cams, grid, bg, 1, 25.0)
+    stage = ClosestToMeanColour()
+    outs = stage.outputs(ctx)
+    assert outs["colour/rgb"].dims == ("x", "y", "z", "channel") and outs["colour/rgb"].dtype == "uint8"
+    assert outs["colour/surface"].dims == ("x", "y", "z") and outs["colour/surface"].dtype == "bool"
+    static = pickle.loads(pickle.dumps(stage.setup(ctx)))
+    out = stage.compute(static, {"frames/image": imgs, "silhouettes/mask": masks, "hull/occupancy": occ})
+    assert out["colour/rgb"].shape == occ.shape + (3,) and out["colour/surface"].dtype == bool
+    for bad in ({"depth_tolerance": -1}, {"border": 1.5}, {"balance": 1}, {"gamma": 2}):
+        with pytest.raises(GraphError, match="colour.closest_to_mean"):
+            ClosestToMeanColour(**bad)
+
+
+@pytest.mark.parametrize("seed,kimono", [(11, False), (12, True)], ids=["plain-11", "kimono-12"])
+def test_no_backdrop_colour_on_synthetic_takes(tmp_path_factory, seed, kimono):
+    # the synthetic dancer's colours are never green (hue kept out of 70-175 degrees): green-ish
+    # surface voxels (G > max(R, B) + 20) are backdrop painted on the body
+    s = synthetic_hull(tmp_path_factory, seed, kimono)
+    static = make_static(s["cams"], s["grid"], s["bg"])
+    bare = make_static(s["cams"], s["grid"], s["bg"], border=0, background_distance=0.0, balance=False)
+    for f in range(len(s["images"])):
+        rgb, surf, info = colour_surface(s["images"][f], s["masks"][f], s["occupancy"][f], static)
+        # voxels no camera sees usably (loose hull, floor contact) take their neighbours' colours
+        assert surf.sum() > 5000 and info["uncoloured"] < 0.35 * surf.sum()
+        assert greenish_share(rgb, surf) < 0.005
+        rgb0, surf0, _ = colour_surface(s["images"][f], s["masks"][f], s["occupancy"][f], bare)
+        assert greenish_share(rgb0, surf0) > greenish_share(rgb, surf)
+
+
+def test_depth_slack_is_a_2x2_splatted_zbuffer():
+    from dancestream.stages.colour import depth_slack
+
+    rng = np.random.default_rng(0)
+    H, W = 24, 32
+    u, v = rng.uniform(-2, W + 1, 3000), rng.uniform(-2, H + 1, 3000)
+    d = rng.uniform(1, 3, 3000).astype(np.float32)
+    idx, pix, slack = depth_slack(u, v, d, H, W)
+    z = np.full((H, W), np.inf)
+    for uu, vv, dd in zip(np.floor(u).astype(int), np.floor(v).astype(int), d):
+        for r in (vv, vv + 1):
+            for c in (uu, uu + 1):
+                if 0 <= r < H and 0 <= c < W:
+                    z[r, c] = min(z[r, c], dd)
+    col, row = np.floor(u + 0.5).astype(int), np.floor(v + 0.5).astype(int)
+    inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    assert np.array_equal(idx, np.flatnonzero(inside)) and np.array_equal(pix, (row * W + col)[inside])
+    np.testing.assert_allclose(slack, d[inside] - z[row[inside], col[inside]])
+    assert (slack >= 0).all() and (slack == 0).sum() > 100

@@ -1,0 +1,149 @@
+"""silhouette.chroma on synthetic takes (seeds not used for tuning), against the true masks."""
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from dancestream.engine.stage import Context
+from dancestream.errors import GraphError
+from dancestream.grid import Grid
+from dancestream.stages.silhouette import Background, ChromaSilhouette, chroma_distance, chroma_mask, to_ycc
+from dancestream.take.calibration import read_calibration
+
+_TAKES: dict[tuple[int, bool, int], Path] = {}
+
+
+def synthetic_take(tmp_path_factory, seed: int, kimono: bool, frames: int = 2) -> Path:
+    """A synthetic take, made once per test session (shared by the stage tests)."""
+    key = (seed, kimono, frames)
+    if key not in _TAKES:
+        from dancestream.synth import make_take
+
+        out = tmp_path_factory.getbasetemp() / f"synth-{seed}-{int(kimono)}-{frames}"
+        _TAKES[key] = make_take(out, frames=frames, cameras=8, seed=seed, kimono=kimono, heldout=0)
+    return _TAKES[key]
+
+
+def load_take(take: Path):
+    """Cameras, backgrounds (C,H,W,3), images (F,C,H,W,3) RGB and true masks (F,C,H,W) of a take."""
+    from dancestream.synth import read_ground_truth
+
+    cams = read_calibration(take)
+    rgb = lambda p: cv2.imread(str(p))[..., ::-1]  # noqa: E731
+    bg = np.stack([rgb(take / "background" / f"{c.name}.jpg") for c in cams])
+    gt = read_ground_truth(take)
+    n = gt.sizes["frame"]
+    imgs = np.stack([np.stack([rgb(take / "images" / c.name / f"{f:06d}.jpg") for c in cams]) for f in range(n)])
+    masks = np.asarray(gt["mask"].values) > 0.5
+    return cams, bg, imgs, masks, gt
+
+
+@pytest.fixture(scope="module", params=[(11, False), (12, True)], ids=["plain-11", "kimono-12"])
+def take(request, tmp_path_factory):
+    return load_take(synthetic_take(tmp_path_factory, *request.param))
+
+
+def outline_band(true: np.ndarray) -> np.ndarray:
+    """Pixels within one pixel of the true outline (either side)."""
+    t8 = true.astype(np.uint8)
+    k = np.ones((3, 3), np.uint8)
+    return cv2.dilate(t8, k) != cv2.erode(t8, k)
+
+
+def scores(pred: np.ndarray, true: np.ndarray) -> tuple[float, float, int]:
+    tp = (pred & true).sum()
+    return tp / true.sum(), tp / (pred | true).sum(), int(((pred != true) & ~outline_band(true)).sum())
+
+
+def test_accuracy_against_true_masks(take):
+    cams, bg, imgs, masks, _ = take
+    bgs = [Background.from_rgb(b) for b in bg]
+    res = np.array([scores(chroma_mask(imgs[f, c], bgs[c]), masks[f, c]) for f in range(len(imgs)) for c in range(len(cams))])
+    recall, iou, off = res[:, 0], res[:, 1], res[:, 2]
+    assert recall.mean() >= 0.995, recall
+    assert iou.mean() >= 0.93 and iou.min() >= 0.90, iou
+    # wrong pixels away from the one-pixel outline band are rare (a few pixels per image)
+    area = masks.reshape(len(res), -1).sum(axis=1)
+    assert (off <= 0.01 * area).all(), off
+
+
+def test_refinement_is_what_reaches_both(take):
+    # the chroma threshold alone misses the blurred outline; the luma-refined outline keeps the
+    # IoU and recovers the recall
+    cams, bg, imgs, masks, _ = take
+    bgs = [Background.from_rgb(b) for b in bg]
+    f = 0
+    plain = np.array([scores(chroma_mask(imgs[f, c], bgs[c], refine=False), masks[f, c]) for c in range(len(cams))])
+    refined = np.array([scores(chroma_mask(imgs[f, c], bgs[c]), masks[f, c]) for c in range(len(cams))])
+    missed, missed_plain = 1 - refined[:, 0].mean(), 1 - plain[:, 0].mean()
+    assert missed <= 0.005 and missed < 0.6 * missed_plain, (missed, missed_plain)
+    assert refined[:, 1].mean() >= plain[:, 1].mean() - 0.005
+
+
+@pytest.fixture(scope="module")
+def plain_take(tmp_path_factory):
+    return load_take(synthetic_take(tmp_path_factory, 11, False))
+
+
+def test_chroma_beats_rgb_on_the_shadowed_floor(plain_take):
+    # the same thresholding on RGB distance: at thresholds that keep 99 % of the true foreground,
+    # the shadowed floor (darker than the background, away from the dancer) becomes foreground
+    cams, bg, imgs, masks, _ = plain_take
+    fp_chroma = fp_rgb = n_shadow = 0
+    for f in range(len(imgs)):
+        for c in range(len(cams)):
+            true = masks[f, c]
+            far = cv2.dilate(true.astype(np.uint8), np.ones((7, 7), np.uint8)) == 0
+            ycc, ycc_bg = to_ycc(imgs[f, c]), to_ycc(bg[c])
+            shadow = far & (ycc[..., 0] < 0.85 * ycc_bg[..., 0].astype(np.float32))
+            d_c = chroma_distance(ycc, ycc_bg)
+            d_rgb = np.linalg.norm(imgs[f, c].astype(np.float32) - bg[c].astype(np.float32), axis=-1)
+            fp_chroma += int((shadow & (d_c > np.percentile(d_c[true], 1))).sum())
+            fp_rgb += int((shadow & (d_rgb > np.percentile(d_rgb[true], 1))).sum())
+            n_shadow += int(shadow.sum())
+    assert n_shadow > 500
+    assert fp_rgb > 3 * fp_chroma and fp_rgb > 0.2 * n_shadow, (fp_chroma, fp_rgb, n_shadow)
+    # and the stage itself keeps the shadow out
+    bgs = [Background.from_rgb(b) for b in bg]
+    stage_fp = 0
+    for c in range(len(cams)):
+        far = cv2.dilate(masks[0, c].astype(np.uint8), np.ones((7, 7), np.uint8)) == 0
+        stage_fp += int((far & chroma_mask(imgs[0, c], bgs[c])).sum())
+    assert stage_fp < 0.02 * n_shadow
+
+
+def test_empty_scene_and_exposure_change():
+    rng = np.random.default_rng(0)
+    bg = np.clip(rng.normal((40, 150, 60), 4, (240, 320, 3)), 0, 255).astype(np.uint8)
+    b = Background.from_rgb(bg)
+    assert not chroma_mask(bg, b).any()
+    darker = np.clip(bg.astype(np.float32) * 0.8 + rng.normal(0, 2, bg.shape), 0, 255).astype(np.uint8)
+    assert chroma_mask(darker, b).sum() < 50
+    img = darker.copy()
+    img[100:140, 150:170] = (200, 60, 90)
+    m = chroma_mask(img, b)
+    assert m[102:138, 152:168].all() and m.sum() < 40 * 20 + 150
+
+
+def test_stage_protocol_and_params():
+    rng = np.random.default_rng(1)
+    bg = np.clip(rng.normal((40, 150, 60), 3, (2, 60, 80, 3)), 0, 255).astype(np.uint8)
+    img = bg.copy()
+    img[:, 20:40, 30:50] = (220, 180, 150)
+    from test_hull import ring_cameras
+
+    ctx = Context(ring_cameras(2), Grid(voxel=0.1), bg, 1, 25.0)
+    stage = ChromaSilhouette()
+    var = stage.outputs(ctx)["silhouettes/mask"]
+    assert var.dims == ("camera", "row", "col") and var.dtype == "bool"
+    static = pickle.loads(pickle.dumps(stage.setup(ctx)))
+    out = stage.compute(static, {"frames/image": img})["silhouettes/mask"]
+    assert out.shape == (2, 60, 80) and out.dtype == bool
+    assert out[:, 21:39, 31:49].all() and not out[:, :15].any()
+    for bad in ({"threshold": -3}, {"window": 4}, {"refine": "no"}, {"colour": 1}, {"shadow_min": 1.5}):
+        with pytest.raises(GraphError, match="silhouette.chroma"):
+            ChromaSilhouette(**bad)

@@ -1,0 +1,125 @@
+"""The fold stage: published and recovering variants driven frame by frame as the engine does."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from dancestream.engine.stage import Context
+from dancestream.evaluate import joint_scores, label_scores
+from dancestream.grid import Grid
+from dancestream.model import phantom
+from dancestream.model.skeleton import JOINTS
+from dancestream.stages.track import EllipsoidTracker
+
+N_FRAMES = 12
+
+
+def _context(grid, joints0, n):
+    return Context(cameras=[], grid=grid, background=np.zeros((1, 4, 4, 3), np.uint8), n_frames=n, fps=30.0,
+                   joints_t0={k: joints0[i] for i, k in enumerate(JOINTS)})
+
+
+def _check_declared(stage, ctx, out):
+    decl = stage.outputs(ctx)
+    assert set(out) == set(decl)
+    sizes = {"x": ctx.grid.shape[0], "y": ctx.grid.shape[1], "z": ctx.grid.shape[2], "joint": 16, "part": 11, "xyz": 3}
+    for k, v in decl.items():
+        shape = tuple(v.sizes.get(d, sizes.get(d)) for d in v.dims)
+        assert out[k].shape == shape and out[k].dtype == np.dtype(v.dtype), k
+
+
+def drive(stage, ctx, frames):
+    """init then step with prev = the last outputs; returns the outputs per frame and the model."""
+    static = stage.setup(ctx)
+    outs = []
+    for f, fr in enumerate(frames):
+        if f == 0:
+            model, out = stage.init(static, fr)
+        else:
+            out = stage.step(static, model, outs[-1], fr)
+        outs.append(out)
+    return static, model, outs
+
+
+@pytest.fixture(scope="module")
+def phantom_take():
+    g = Grid(voxel=0.015)
+    mot = phantom.phantom_motion(N_FRAMES, seed=2)
+    frames, truth = [], []
+    for f in range(N_FRAMES):
+        fr = phantom.phantom_frame(g, mot[f], dilate=2)
+        truth.append(fr.pop("truth"))
+        frames.append(fr)
+    return g, mot, frames, truth
+
+
+def test_recover_tracks_capsule_body(phantom_take):
+    g, mot, frames, truth = phantom_take
+    ctx = _context(g, mot[0], N_FRAMES)
+    st = EllipsoidTracker()
+    static, model, outs = drive(st, ctx, frames)
+    _check_declared(st, ctx, outs[0])
+    _check_declared(st, ctx, outs[-1])
+    js = joint_scores(np.array([o["pose/joint_position"] for o in outs]), mot)
+    assert js["mpjpe_m"] < 0.02 and js["failure_frames"] == 0 and js["pcp"] == 1.0
+    acc = [label_scores(o["labels/part"], t, f["hull/occupancy"])["accuracy"] for o, t, f in zip(outs, truth, frames)]
+    assert min(acc) > 0.8
+    # face and both hands are found and followed
+    assert np.all(outs[-1]["pose/skin_size"] > 0)
+    assert np.all(np.linalg.norm(outs[-1]["pose/skin_position"] - outs[0]["pose/skin_position"], axis=1) < 0.5)
+
+
+def test_step_is_deterministic_from_stored_state(phantom_take):
+    g, mot, frames, _ = phantom_take
+    ctx = _context(g, mot[0], N_FRAMES)
+    for recover in (True, False):
+        st = EllipsoidTracker(recover=recover)
+        static, model, outs = drive(st, ctx, frames[:3])
+        # what the engine reads back from the store is a copy of what was returned
+        prev = {k: np.array(v, copy=True) for k, v in outs[1].items()}
+        again = st.step(static, {k: np.array(v) for k, v in model.items()}, prev, frames[2])
+        for k in outs[2]:
+            assert np.array_equal(outs[2][k], again[k], equal_nan=True), k
+
+
+def test_published_variant_runs_and_labels(phantom_take):
+    g, mot, frames, truth = phantom_take
+    ctx = _context(g, mot[0], N_FRAMES)
+    st = EllipsoidTracker(recover=False)
+    _, _, outs = drive(st, ctx, frames[:4])
+    _check_declared(st, ctx, outs[-1])
+    occ = frames[3]["hull/occupancy"]
+    lab = outs[-1]["labels/part"]
+    assert np.array_equal(lab > 0, occ)  # every hull voxel labelled, nothing else
+    assert set(np.unique(outs[-1]["labels/provisional"][occ])) == set(range(1, 12))
+    assert label_scores(lab, truth[3], occ)["accuracy"] > 0.7
+
+
+def test_static_outputs_match_model(phantom_take):
+    g, mot, frames, _ = phantom_take
+    ctx = _context(g, mot[0], N_FRAMES)
+    st = EllipsoidTracker()
+    model, _ = st.init(st.setup(ctx), frames[0])
+    decl = st.static_outputs(ctx)
+    assert set(model) == set(decl)
+    for k, v in decl.items():
+        assert model[k].shape[0] == 11 and v.dims[0] == "part" and len(v.dims) == model[k].ndim, k
+
+
+def test_lost_limb_is_reseeded(phantom_take):
+    from dancestream.model import kinematics as kin
+
+    g, mot, frames, _ = phantom_take
+    ctx = _context(g, mot[0], N_FRAMES)
+    st = EllipsoidTracker()
+    static, model, outs = drive(st, ctx, frames[:3])
+    prev = dict(outs[-1])
+    a = prev["pose/joint_angle"].copy()
+    i = 4  # L-UpperArm thrown 70 degrees off
+    a[i] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(a[i]) @ kin.rotvec_to_matrix(np.array([0.0, 1.2, 0.0])))
+    prev["pose/joint_angle"] = a
+    out = st.step(static, model, prev, frames[3])
+    assert out["pose/reseeded"][i] == 1
+    err = np.linalg.norm(out["pose/joint_position"] - mot[3], axis=1)
+    assert err.max() < 0.06
