@@ -435,6 +435,7 @@ def reseed_limbs(
     gain: float = 1.1,
     feet: np.ndarray | None = None,
     unexplained_ratio: float = 0.3,
+    max_fits: int = 4,
 ) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
     """Detect limbs whose fit degraded and re-seed them.
 
@@ -442,7 +443,8 @@ def reseed_limbs(
     than ``lost_ratio`` of the point weight it explained at frame 0 (``model.core_weight``), when
     hull points nobody explains within the child's reach of its joint weigh more than
     ``unexplained_ratio`` of the child's frame-0 weight (a forearm stuck folded while the arm
-    unfolds), or when its hand is seen away from the model's wrist.
+    unfolds), or when its hand is seen away from the model's wrist. At most ``max_fits``
+    candidate fits are tried per frame (the most deficient limbs first), bounding the cost.
     It is then re-seeded from the points nobody explains within its reach (the direction from
     its joint to their centroid) and from the principal axis of the points currently assigned
     to it (the paper found the PCA of a part's voxels robust), straightened, and re-fitted with
@@ -464,7 +466,11 @@ def reseed_limbs(
                 hand = np.linalg.norm(model.skin_offset[i] - np.array([model.bone_length[i], 0, 0]))
                 if np.linalg.norm(anchors[k] - wrist) > hand + 0.12:
                     far[int(i)] = anchors[k]
-    for a, c in LIMBS:
+    fits = 0
+    order = sorted(LIMBS, key=lambda l: min(ratio[l[0]], ratio[l[1]]))
+    for a, c in order:
+        if fits >= max_fits:
+            break
         W, o = model.frames(ang, rt)
         joint, elbow = o[a], o[c]
         reach = model.bone_length[a] + model.section[c, 1]
@@ -493,14 +499,15 @@ def reseed_limbs(
         active[[a, c]] = True
         for turn, d, straight in cands:
             nd = np.linalg.norm(d)
-            if nd < 1e-6:
+            if nd < 1e-6 or fits >= max_fits:
                 continue
+            fits += 1
             delta = np.zeros((P, 3))
             delta[turn] = _turn_towards(W[turn][:, 0], d / nd)
             a2, r2 = apply_update(ang, rt, W, np.zeros(3), delta)
             if straight:
                 a2[c] = model.rest_angle[c]
-            a2, r2, inf2 = fit_articulated(model, pts, weight, a2, r2, anchors, params, active=active, feet=feet)
+            a2, r2, inf2 = fit_articulated(model, pts, weight, a2, r2, anchors, replace(params, n_iter=4), active=active, feet=feet)
             h2 = inlier_weight(inf2["assign"], inf2["dist"], weight, params.cutoff)
             if h2[a] + h2[c] > gain * best[0]:
                 best = (h2[a] + h2[c], a2, r2, inf2)
@@ -523,7 +530,7 @@ def reseed_body(
     params: FitParams = FitParams(),
     feet: np.ndarray | None = None,
     lost_ratio: float = 0.75,
-    n_yaw: int = 12,
+    n_yaw: int = 8,
     gain: float = 1.1,
 ) -> tuple[np.ndarray, np.ndarray, dict, bool]:
     """Re-seed the whole body when its cores explain less than ``lost_ratio`` of the weight they
@@ -544,7 +551,7 @@ def reseed_body(
         Rz = kin.rotvec_to_matrix(delta[0])
         a2, r2 = apply_update(angles, root, W, np.zeros(3), delta)
         r2 = pelvis + Rz @ (root - pelvis)
-        a2, r2, inf2 = fit_articulated(model, pts, weight, a2, r2, None, params, feet=feet)
+        a2, r2, inf2 = fit_articulated(model, pts, weight, a2, r2, None, replace(params, n_iter=3), feet=feet)
         h2 = inlier_weight(inf2["assign"], inf2["dist"], weight, params.cutoff).sum()
         if h2 > best[0]:
             best = (h2, a2, r2, inf2)

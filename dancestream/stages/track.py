@@ -4,9 +4,18 @@
 nearest neighbour from t-1 with skin regions forced, connectivity clean-up and the volume step;
 tree-ordered ellipsoid-count pose search; final labels by Mahalanobis distance.
 
-``EllipsoidTracker(recover=True)`` (default) fits the whole skeleton to the hull at once with the
-previous pose as a prior (no labels feed on themselves), skin anchors tracked by position, size
-and colour, and re-seeds parts whose fit degrades; labels then follow from the fitted pose.
+``EllipsoidTracker(recover=True)`` (default) fits the whole skeleton to the hull at once
+(:func:`dancestream.stages.fitting.fit_articulated`): Gauss-Newton on the parts' *core*
+sections (calibrated at frame 0 so that the frame-0 pose is a fixed point), starting from a damped
+constant-velocity prediction that is also the prior; the twist of round parts comes from the
+children because the tree is solved jointly; neck/spine springs, hinge knees and elbows; skin
+anchors (face point, hand-to-wrist distance) gated around the prediction and scored by size and
+colour; the feet seen near the floor anchor the shins. Limbs whose fit degrades are re-seeded
+(:func:`~dancestream.stages.fitting.reseed_limbs`), the whole body re-oriented when it is lost
+(:func:`~dancestream.stages.fitting.reseed_body`). Labels are not copied from frame to frame:
+they follow from the fitted pose (a person's rule: containing section, then bone projection,
+then distance), then the connectivity clean-up. ``labels/provisional`` holds the labels of the
+predicted pose.
 """
 from __future__ import annotations
 
@@ -331,7 +340,9 @@ class EllipsoidTracker(FoldStage):
         prov_c, _, _ = ft.assign(cpts, W0, o0, m)
         feet = ini.feet_observed(pts, idx, m, W0, o0) if static.feet else None
         ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, anchors, static.fit, feet=feet)
-        ang, root, info, whole = ft.reseed_body(m, cpts, cw, ang, root, info, anchors, static.fit, feet=feet)
+        whole = False
+        if not np.all(np.asarray(prev["pose/reseeded"]) == 1):  # at most every other frame
+            ang, root, info, whole = ft.reseed_body(m, cpts, cw, ang, root, info, anchors, static.fit, feet=feet)
         ang, root, info, reseeded = ft.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, feet=feet)
         if whole:
             reseeded[:] = 1
