@@ -191,7 +191,7 @@ def _check_outputs(stage: Stage, out: dict, declared: Iterable[str], frame: int)
 
 def frame_block(store: str, stages: list[Stage], statics: list[Any], frames: list[int], todo: dict[str, set[int]], ctx: Context) -> dict:
     """Run the frame stages over ``frames``; returns per-stage seconds and frame counts."""
-    root = st.open_group(store, mode="r+")
+    root = st.ArrayCache(st.open_group(store, mode="r+"))
     secs: dict[str, float] = defaultdict(float)
     count: dict[str, int] = defaultdict(int)
     declared = {s.name: list(s.outputs(ctx)) for s in stages}
@@ -221,7 +221,7 @@ def frame_block(store: str, stages: list[Stage], statics: list[Any], frames: lis
 
 def fold_block(store: str, stage: FoldStage, static: Any, frames: list[int], ctx: Context, *deps: Any) -> dict:
     """Run a fold stage over consecutive ``frames`` (after the previous block finished)."""
-    root = st.open_group(store, mode="r+")
+    root = st.ArrayCache(st.open_group(store, mode="r+"))
     outs = list(stage.outputs(ctx))
     statics = list(stage.static_outputs(ctx))
     model: dict[str, np.ndarray] | None = None

@@ -153,6 +153,27 @@ def group_attrs(root: zarr.Group, group: str) -> dict | None:
 # --------------------------------------------------------------------------- frame I/O
 
 
+class ArrayCache:
+    """A zarr group whose arrays are each opened once.
+
+    Every ``group[key]`` lookup re-reads metadata and, in zarr 3.1, leaves a little memory
+    behind (measured: +6 MB per 1,800 lookups): the frame loops look each array up once.
+    """
+
+    def __init__(self, group: zarr.Group) -> None:
+        self.group = group
+        self._arrays: dict[str, Any] = {}
+
+    def __getitem__(self, key: str) -> Any:
+        arr = self._arrays.get(key)
+        if arr is None:
+            arr = self._arrays[key] = self.group[key]
+        return arr
+
+    def __contains__(self, key: str) -> bool:
+        return key in self._arrays or key in self.group
+
+
 def read_frame(root: zarr.Group, key: str, frame: int) -> np.ndarray:
     """One frame of variable ``"group/var"``."""
     return np.asarray(root[key][frame])

@@ -99,7 +99,7 @@ def _write(take: Take, path: Path, fp: str, progress: Callable[[int, int], None]
     # numpy-backed variables (background, calibration, coordinates) are written by to_zarr
     # eagerly; only the dask-backed image template is left to fill frame by frame.
     st.consolidate(path)
-    g = st.open_group(path, mode="r+")
+    g = st.ArrayCache(st.open_group(path, mode="r+"))
     readers = [take.frames(n) for n in take.names]
     image = g["frames/image"]
     for f in range(take.n_frames):
