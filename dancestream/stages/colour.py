@@ -36,9 +36,8 @@ class ColourStatic:
     """Per-take constants of the colour stage."""
 
     cameras: list  # Camera objects (intrinsics, distortion)
-    rotations: list[np.ndarray]  # per camera R as rebuilt from its Rodrigues vector (as OpenCV)
-    lo: np.ndarray  # grid origin (3,)
-    voxel: float
+    cam_matrix: np.ndarray  # (3C, 3) float32: voxel index -> camera coordinates, linear part (R * voxel)
+    cam_offset: np.ndarray  # (3C, 1) float32: camera coordinates of voxel index (0, 0, 0)
     background_crcb: np.ndarray  # (C, 2, H*W) float32
     background_luma: np.ndarray  # (C, H*W) float32
     gain: np.ndarray  # (C, 3) float32 per-camera colour gains (1 without balancing)
@@ -62,13 +61,21 @@ def surface(occupancy: np.ndarray) -> np.ndarray:
     return out
 
 
+def _any_rows(a: np.ndarray) -> np.ndarray:
+    """``a.any(axis=1)`` of a 2-d bool array, eight bytes at a time when the rows allow it."""
+    if a.shape[1] % 8 == 0 and a.flags.c_contiguous:
+        return (a.view(np.uint64) != 0).any(axis=1)
+    return a.any(axis=1)
+
+
 def _bbox(occ: np.ndarray) -> list[tuple[int, int]] | None:
-    xs = np.flatnonzero(occ.any(axis=(1, 2)))
+    """Index bounds ``[(lo, hi)] * 3`` of the occupied voxels, None if there are none."""
+    xs = np.flatnonzero(_any_rows(occ.reshape(len(occ), -1)))
     if len(xs) == 0:
         return None
-    sub = occ[xs[0]: xs[-1] + 1]
-    ys = np.flatnonzero(sub.any(axis=(0, 2)))
-    zs = np.flatnonzero(sub.any(axis=(0, 1)))
+    plane = np.bitwise_or.reduce(occ[xs[0]: xs[-1] + 1], axis=0)  # (Y, Z)
+    ys = np.flatnonzero(_any_rows(plane))
+    zs = np.flatnonzero(plane.any(axis=0))
     return [(int(xs[0]), int(xs[-1]) + 1), (int(ys[0]), int(ys[-1]) + 1), (int(zs[0]), int(zs[-1]) + 1)]
 
 
@@ -120,8 +127,12 @@ def make_static(cameras: list, grid, background: np.ndarray, depth_tolerance: fl
     C = len(cameras)
     bg = background.reshape(C, -1, 3).astype(np.float32)
     gain = background_gains(background) if balance else np.ones((C, 3), np.float32)
-    return ColourStatic(list(cameras), [_rotation(c) for c in cameras], np.asarray(grid.lo, np.float64),
-                        float(grid.voxel), np.ascontiguousarray(_crcb(bg).transpose(0, 2, 1)),
+    # R as rebuilt from the Rodrigues vector (as OpenCV); x_cam = R (lo + (ijk + 0.5) voxel) + T
+    R = np.stack([_rotation(c) for c in cameras])
+    centre0 = np.asarray(grid.lo, np.float64) + 0.5 * float(grid.voxel)
+    offset = R @ centre0 + np.stack([np.asarray(c.T, np.float64).reshape(3) for c in cameras])
+    return ColourStatic(list(cameras), (R * float(grid.voxel)).reshape(3 * C, 3).astype(np.float32),
+                        offset.reshape(3 * C, 1).astype(np.float32), np.ascontiguousarray(_crcb(bg).transpose(0, 2, 1)),
                         bg @ _YCRCB[0], gain, float(depth_tolerance),
                         max(float(fallback_tolerance), float(depth_tolerance)), int(border), float(background_distance),
                         bool(balance), bool(fill))
@@ -223,8 +234,10 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
     flat = (ijk[:, 0] * Y + ijk[:, 1]) * Z + ijk[:, 2]
     N, C = len(ijk), len(static.cameras)
     H, W = images.shape[1:3]
-    world = (static.lo + (ijk + 0.5) * static.voxel).astype(np.float32)  # (N, 3); colour needs no exactness
-    wx, wy, wz = (np.ascontiguousarray(world[:, a]) for a in range(3))
+    # camera coordinates of the voxel centres, all cameras in one product (N, 3) @ (3, 3C)
+    cam_xyz = ijk.astype(np.float32) @ static.cam_matrix.T
+    cam_xyz += static.cam_offset.T
+    cam_xyz = np.ascontiguousarray(cam_xyz.T).reshape(C, 3, N)
     bkernel = np.ones((2 * static.border + 1,) * 2, np.uint8)
     frame_gains = _frame_gains(images, masks, static) if static.balance else np.ones(C, np.float32)
     # candidates as (voxel, camera) pairs; per-camera tables are (C, N) so reductions over the
@@ -234,11 +247,7 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
     pair_of = np.full((C, N), -1, dtype=np.int64)
     offset = 0
     for c, cam in enumerate(static.cameras):
-        R = static.rotations[c].astype(np.float32)
-        T = cam.T.astype(np.float32)
-        xc = wx * R[0, 0] + wy * R[0, 1] + wz * R[0, 2] + T[0]
-        yc = wx * R[1, 0] + wy * R[1, 1] + wz * R[1, 2] + T[1]
-        zc = wx * R[2, 0] + wy * R[2, 1] + wz * R[2, 2] + T[2]
+        xc, yc, zc = cam_xyz[c]
         u, v = project_camera_coords(cam, xc, yc, zc)
         seen, p, sl_ = depth_slack(u, v, zc, H, W)
         m8 = masks[c].view(np.uint8) if masks.dtype == bool else masks[c].astype(np.uint8)

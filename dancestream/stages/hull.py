@@ -36,17 +36,16 @@ def _fill_blocks(out: np.ndarray, origins: np.ndarray, size: int) -> None:
     view[o[:, 0], :, o[:, 1], :, o[:, 2], :] = True
 
 
-def _any_row(mixed: np.ndarray) -> np.ndarray:
-    """``mixed.any(axis=1)`` for a (n, C) bool array, fast for C a multiple of 8."""
-    if mixed.shape[1] % 8 == 0 and mixed.flags.c_contiguous:
-        return (mixed.view(np.uint64) != 0).any(axis=1) if mixed.shape[1] > 8 else mixed.view(np.uint64)[:, 0] != 0
-    return mixed.any(axis=1)
-
-
 def _box_level(lv, ids: np.ndarray, mixed: np.ndarray, sat: np.ndarray, sat_off: np.ndarray, W1: int,
                keep: bool) -> np.ndarray:
-    """Test all (block, camera) pairs still mixed at a box level at once; returns ``dead``."""
-    cams, rows = np.nonzero(mixed.T)  # camera-major: each camera's table is read in one sweep
+    """Test all (camera, block) pairs still mixed at a box level at once; returns ``dead``.
+
+    ``mixed`` is camera-major ``(C, n)``: its nonzero pairs come camera by camera, so each
+    camera's table is read in one sweep.
+    """
+    n = len(ids)
+    pair = np.flatnonzero(mixed)
+    cams, rows = np.divmod(pair, n)
     key = cams * lv.p00.shape[1] + ids[rows]
     p00 = lv.p00.reshape(-1)[key] + sat_off[cams]
     w = lv.w.reshape(-1)[key].astype(np.int32)
@@ -56,10 +55,10 @@ def _box_level(lv, ids: np.ndarray, mixed: np.ndarray, sat: np.ndarray, sat_off:
         empty, full = cnt == lv.special.reshape(-1)[key], cnt == lv.area.reshape(-1)[key]
     else:
         empty, full = cnt == 0, cnt == lv.special.reshape(-1)[key]
-    mixed[rows[full], cams[full]] = False
-    dead = np.zeros(len(ids), dtype=bool)
+    mixed.reshape(-1)[pair[full]] = False
+    dead = np.zeros(n, dtype=bool)
     dead[rows[empty]] = True
-    mixed[dead] = False
+    mixed[:, dead] = False
     return dead
 
 
@@ -69,7 +68,7 @@ def _voxel_level(lut: HullLUT, ids: np.ndarray, mixed: np.ndarray, flat: np.ndar
     nvox = lut.block**3
     hw = flat.shape[1] - 1
     for c in lut.order:
-        sub = np.flatnonzero(mixed[:, c] & ~dead)
+        sub = np.flatnonzero(mixed[c] & ~dead)
         if len(sub) == 0:
             continue
         b = ids[sub]
@@ -113,28 +112,21 @@ def carve(masks: np.ndarray, lut: HullLUT) -> np.ndarray:
     keep = lut.keep_outside
     out = np.zeros(lut.padded, dtype=bool)
     B = lut.block
-    Cp = -(-C // 8) * 8  # pad the camera axis so rows are whole 64-bit words
-
-    def fresh(n: int) -> np.ndarray:
-        m = np.zeros((n, Cp), dtype=bool)
-        m[:, :C] = True
-        return m
-
     if lut.group is not None:
         ids = np.arange(len(lut.members), dtype=np.int64)
-        mixed = fresh(len(ids))
+        mixed = np.ones((C, len(ids)), dtype=bool)
         dead = _box_level(lut.group, ids, mixed, sat, sat_off, W + 1, keep)
-        done = ~_any_row(mixed)
+        done = ~np.logical_or.reduce(mixed, axis=0)
         full = lut.members[ids[done & ~dead]].reshape(-1)
         _fill_blocks(out, lut.origin[full[full >= 0]], B)
         rows = lut.members[ids[~done]]
-        mixed = np.repeat(mixed[~done], rows.shape[1], axis=0)
+        mixed = np.repeat(mixed[:, ~done], rows.shape[1], axis=1)
         rows = rows.reshape(-1)
         ok = rows >= 0
-        ids, mixed = rows[ok].astype(np.int64), mixed[ok]
+        ids, mixed = rows[ok].astype(np.int64), mixed[:, ok]
     else:
         ids = np.arange(len(lut.origin), dtype=np.int64)
-        mixed = fresh(len(ids))
+        mixed = np.ones((C, len(ids)), dtype=bool)
 
     for li, size in enumerate(lut.sizes):
         if len(ids) == 0:
@@ -146,15 +138,15 @@ def carve(masks: np.ndarray, lut: HullLUT) -> np.ndarray:
             out.reshape(-1)[lut.origin_flat[k] + lut.local_flat[j]] = True
             break
         dead = _box_level(lut.levels[li], ids, mixed, sat, sat_off, W + 1, keep)
-        done = ~_any_row(mixed)
+        done = ~np.logical_or.reduce(mixed, axis=0)
         fin = ids[done & ~dead]
         if len(fin):
             k, j = np.divmod(fin, nsub)
             _fill_blocks(out, lut.origin[k] + lut.local[size][j], size)
-        ids, mixed = ids[~done], mixed[~done]
+        ids, mixed = ids[~done], mixed[:, ~done]
         r = (size // lut.sizes[li + 1]) ** 3
         ids = (ids[:, None] * r + np.arange(r)).reshape(-1)
-        mixed = np.repeat(mixed, r, axis=0)
+        mixed = np.repeat(mixed, r, axis=1)
     X, Y, Z = lut.shape
     if out.shape != (X, Y, Z):
         out = np.ascontiguousarray(out[:X, :Y, :Z])

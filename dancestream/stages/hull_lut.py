@@ -135,16 +135,18 @@ def _merge_stats(st: np.ndarray) -> np.ndarray:
 
 
 def _tables(st: np.ndarray, width: int, keep: bool):
-    """``(p00, h, w, special, area)`` from box statistics ``(N, 6)`` (see :class:`Level`)."""
+    """``(p00, h, w, special, area)`` from box statistics ``(N, 6)`` (int16 or int32; see :class:`Level`)."""
     some = st[:, 4] > 0
-    r0, c0, r1, c1 = (np.where(some, st[:, i], 0) for i in range(4))
+    if some.all():
+        r0, c0, r1, c1 = (st[:, i].astype(np.int32) for i in range(4))
+    else:
+        r0, c0, r1, c1 = (np.where(some, st[:, i], 0).astype(np.int32) for i in range(4))
     h, w = r1 - r0, c1 - c0
-    area = (h * w).astype(np.int32)
+    area = h * w
     alls = st[:, 4] == st[:, 5]
     special = np.where(alls, 0 if keep else area, -1).astype(np.int32)
     small = np.uint8 if max(int(h.max(initial=0)), int(w.max(initial=0))) < 256 else np.uint16
-    return ((r0 * (width + 1) + c0).astype(np.int32), h.astype(small), w.astype(small), special,
-            area if keep else None)
+    return r0 * (width + 1) + c0, h.astype(small), w.astype(small), special, area if keep else None
 
 
 def _empty_level(size: int, C: int, n: int, keep: bool) -> Level:
@@ -202,29 +204,53 @@ def lookup_index(u: np.ndarray, v: np.ndarray, height: int, width: int, lookup: 
 
 
 def cell_masks(masks: np.ndarray) -> np.ndarray:
-    """``(C, H + 1, W + 1)`` lookup images of the ``"cell"`` rule (see :func:`lookup_index`)."""
+    """``(C, H + 1, W + 1)`` lookup images of the ``"cell"`` rule (see :func:`lookup_index`).
+
+    Pixel ``(r, c)`` is in the cells ``(r..r+1, c..c+1)``: four shifted ORs, all cameras at once.
+    """
     C, H, W = masks.shape
-    out = np.empty((C, H + 1, W + 1), dtype=bool)
-    k = np.ones((2, 2), np.uint8)
-    for c in range(C):
-        p = cv2.copyMakeBorder(np.ascontiguousarray(masks[c]).view(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
-        out[c] = cv2.dilate(p, k, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT, borderValue=0)[: H + 1, : W + 1] > 0
+    m = np.asarray(masks, dtype=bool)
+    out = np.zeros((C, H + 1, W + 1), dtype=bool)
+    out[:, :H, :W] = m
+    out[:, 1:, :W] |= m
+    out[:, :H, 1:] |= m
+    out[:, 1:, 1:] |= m
     return out
 
 
 def _block_pixels(cam, grid, origins: np.ndarray, local: np.ndarray, shape, pad: bool, lookup: str = "cell"):
     """Rows, columns (int16) in the lookup image and on-image flags ``(n, B^3)`` of the voxels of
-    top blocks with voxel ``origins`` ``(n, 3)`` (see :func:`lookup_index`)."""
+    top blocks with voxel ``origins`` ``(n, 3)`` (see :func:`lookup_index`).
+
+    The projection runs in float32; the few centres whose float32 pixel coordinate lies within
+    a safety margin of a rounding boundary (or that are close to the camera plane or far off
+    axis) are projected again in float64, so the result is that of the float64 projection.
+    """
     R = _rotation(cam)
     v = grid.voxel
     lo = np.asarray(grid.lo, dtype=np.float64)
     base = (lo + (origins + 0.5) * v) @ R.T + cam.T  # (n, 3) camera coords of block's first centre
     off = (local * v) @ R.T  # (B^3, 3)
-    xc = base[:, 0:1] + off[None, :, 0]
-    yc = base[:, 1:2] + off[None, :, 1]
-    zc = base[:, 2:3] + off[None, :, 2]
+    b32, o32 = base.astype(np.float32), off.astype(np.float32)
+    xc = b32[:, 0:1] + o32[None, :, 0]
+    yc = b32[:, 1:2] + o32[None, :, 1]
+    zc = b32[:, 2:3] + o32[None, :, 2]
     u, vv = project_camera_coords(cam, xc, yc, zc)
     row, col, inside = lookup_index(u, vv, cam.height, cam.width, lookup)
+    # float32 error is ~1e-6 of the normalised coordinate; the margin is ~30x that at fx = 300
+    tol = np.float32(3e-5 * max(float(cam.K[0, 0]), float(cam.K[1, 1])))
+    shift = np.float32(0.5 if lookup == "pixel" else 0.0)
+    with np.errstate(invalid="ignore"):
+        fu, fv = u + shift, vv + shift
+        redo = ~((np.abs(fu - np.rint(fu)) > tol) & (np.abs(fv - np.rint(fv)) > tol))  # NaN: redo
+        redo |= ~(zc > 0.1) | (np.abs(xc) > 2 * zc) | (np.abs(yc) > 2 * zc)
+    k = np.flatnonzero(redo)
+    if len(k):
+        blk, vox = np.divmod(k, off.shape[0])
+        u64, v64 = project_camera_coords(cam, base[blk, 0] + off[vox, 0], base[blk, 1] + off[vox, 1],
+                                         base[blk, 2] + off[vox, 2])
+        r64, c64, i64 = lookup_index(u64, v64, cam.height, cam.width, lookup)
+        row.reshape(-1)[k], col.reshape(-1)[k], inside.reshape(-1)[k] = r64, c64, i64
     if pad:
         inside &= ~((origins[:, None, :] + local[None]) >= np.asarray(shape)).any(axis=-1)
     row = np.where(inside, row, 0).astype(np.int16)
@@ -322,7 +348,7 @@ def build_lut(cameras: list, grid, block: int = 8, group: int = 4, keep_outside:
         base[c] = base_c
         del off
         # box statistics bottom-up: the finest level from voxels, then each from its children
-        st = st.reshape(-1, 6).astype(np.int32)
+        st = st.reshape(-1, 6)  # int16: the finest boxes; merged levels are int32
         for li in range(nlev - 1, -1, -1):
             if li < nlev - 1:
                 st = _merge_stats(st.reshape(-1, 8, 6))

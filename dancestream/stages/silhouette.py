@@ -110,21 +110,21 @@ def clean_mask(mask: np.ndarray, min_area: int, hole_area: int) -> np.ndarray:
     """
     m8 = mask.astype(np.uint8)
     if min_area > 0:
-        n, lab = cv2.connectedComponents(m8, connectivity=8, ltype=cv2.CV_32S)
-        if n > 2 or (n == 2 and m8.sum() < min_area):
-            keep = np.bincount(lab.reshape(-1), minlength=n) >= min_area
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(m8, connectivity=8, ltype=cv2.CV_32S)
+        small = stats[:, cv2.CC_STAT_AREA] < min_area
+        small[0] = False
+        if small.any():
+            keep = ~small
             keep[0] = False
             m8 = keep[lab].view(np.uint8)
     if hole_area > 0:
-        inv = 1 - m8
-        n, lab = cv2.connectedComponents(inv, connectivity=4, ltype=cv2.CV_32S)
-        if n > 2:
-            area = np.bincount(lab.reshape(-1), minlength=n)
-            fill = area < hole_area
-            fill[0] = False
-            fill[np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))] = False
-            if fill.any():
-                m8 = m8 | fill[lab].view(np.uint8)
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(1 - m8, connectivity=4, ltype=cv2.CV_32S)
+        H, W = m8.shape
+        x, y, w, h = (stats[:, i] for i in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
+        fill = (stats[:, cv2.CC_STAT_AREA] < hole_area) & (x > 0) & (y > 0) & (x + w < W) & (y + h < H)
+        fill[0] = False
+        if fill.any():
+            m8 = m8 | fill[lab].view(np.uint8)
     return m8.astype(bool)
 
 
@@ -203,7 +203,14 @@ def chroma_mask(image: np.ndarray, background: Background, **params: Any) -> np.
     m = (differs & ~shadow) | luma
     if p["refine"] and p["band"] > 0:
         m = _refine(m, ycc[rs, cs], Y, cr, cb, Yb, br, bb, p)
-    out[rs, cs] = clean_mask(m, p["min_area"], p["hole_area"])
+    # clean-up inside the mask's bounding box plus one pixel: components are the same, and a
+    # backdrop region touching that box's edge touches the region's edge or the outside
+    x, y, w, h = cv2.boundingRect(m.view(np.uint8))
+    if w == 0:
+        return out
+    hh, ww = m.shape
+    br_, bc_ = slice(max(y - 1, 0), min(y + h + 1, hh)), slice(max(x - 1, 0), min(x + w + 1, ww))
+    out[rs, cs][br_, bc_] = clean_mask(m[br_, bc_], p["min_area"], p["hole_area"])
     return out
 
 
@@ -212,29 +219,30 @@ def _refine(m: np.ndarray, ycc: np.ndarray, Y, cr, cb, Yb, br, bb, p: dict) -> n
     m8 = m.view(np.uint8)
     band, w = p["band"], p["window"]
     sure_fg = cv2.erode(m8, _square(1))
-    sure_bg = 1 - cv2.dilate(m8, _square(band))
     near = cv2.dilate(m8, _square(band - 1)) if band > 1 else m8
-    unsure = np.flatnonzero(((near > 0) & (sure_fg == 0)).reshape(-1))
-    if len(unsure) == 0:
+    unsure8 = cv2.subtract(near, sure_fg)
+    x, y, bw, bh = cv2.boundingRect(unsure8)
+    if bw == 0:
         return m
-    # window sums at the unsure pixels from summed-area tables (integer, exact)
-    fg = cv2.bitwise_and(ycc, ycc, mask=sure_fg)
-    s1, s2 = cv2.integral2(fg, sdepth=cv2.CV_32S, sqdepth=cv2.CV_64F)
-    yb8 = np.clip(Yb, 0, 255).astype(np.uint8)
-    cnt = cv2.integral(cv2.merge([sure_fg, sure_bg, ycc[..., 0] * sure_bg, yb8 * sure_bg]), sdepth=cv2.CV_32S)
-    hh, ww = m.shape
-    r, c = np.divmod(unsure, ww)
+    # window sums only over the band's bounding box (plus half a window: the windows outside it
+    # are clipped at the region's edge exactly as they would be without the crop)
     h = w // 2
-    r0, r1 = np.clip(r - h, 0, hh) * (ww + 1), np.clip(r + h + 1, 0, hh) * (ww + 1)
-    c0, c1 = np.clip(c - h, 0, ww), np.clip(c + h + 1, 0, ww)
-    corners = np.concatenate([r1 + c1, r0 + c1, r1 + c0, r0 + c0])
-    n = len(unsure)
+    hh, ww = m.shape
+    rs, cs = slice(max(y - h, 0), min(y + bh + h, hh)), slice(max(x - h, 0), min(x + bw + h, ww))
+    sfg = sure_fg[rs, cs]
+    sbg = 1 - cv2.dilate(m8, _square(band))[rs, cs]
+    yc = ycc[rs, cs]
+    unsure = np.flatnonzero(unsure8[rs, cs])
+    fg = cv2.bitwise_and(yc, yc, mask=sfg)
+    yb8 = np.clip(Yb[rs, cs], 0, 255).astype(np.uint8)
+    cnt = cv2.merge([sfg, sbg, yc[..., 0] * sbg, yb8 * sbg])
+    k = (w, w)
 
-    def box(t):
-        v = t.reshape(-1, t.shape[-1])[corners].reshape(4, n, -1)
-        return ((v[0] - v[1]) - (v[2] - v[3])).astype(np.float32)
+    def box(a, sq=False):
+        f = cv2.sqrBoxFilter if sq else cv2.boxFilter
+        return f(a, cv2.CV_32F, k, normalize=False, borderType=cv2.BORDER_CONSTANT).reshape(-1, a.shape[-1])[unsure]
 
-    S1, S2, N = box(s1), box(s2), box(cnt)  # (n, 3), (n, 3), (n, 4)
+    S1, S2, N = box(fg), box(fg, True), box(cnt)  # (n, 3), (n, 3), (n, 4): exact integer sums
     nf = N[:, 0]
     ok = nf > 0.5
     nfi = 1.0 / np.maximum(nf, 1e-3)
@@ -244,9 +252,9 @@ def _refine(m: np.ndarray, ycc: np.ndarray, Y, cr, cb, Yb, br, bb, p: dict) -> n
     vy, vc = var[:, 0], var[:, 1] + var[:, 2]
     s = np.where(N[:, 1] > 0.5, (N[:, 2] + 0.5) / (N[:, 3] + 0.5), 1.0)
     s = np.clip(s, 0.3, 1.3)
-    yp, crp, cbp = Y.reshape(-1)[unsure], cr.reshape(-1)[unsure], cb.reshape(-1)[unsure]
-    ybe = s * Yb.reshape(-1)[unsure]
-    bre, bbe = s * br.reshape(-1)[unsure], s * bb.reshape(-1)[unsure]
+    at = lambda a: a[rs, cs].reshape(-1)[unsure]  # noqa: E731
+    yp, crp, cbp = at(Y), at(cr), at(cb)
+    ybe, bre, bbe = s * at(Yb), s * at(br), s * at(bb)
     dy = yf - ybe
     a_y = (yp - ybe) / np.where(np.abs(dy) > 1e-3, dy, 1e-3)
     ecr, ecb = crf - bre, cbf - bbe
@@ -255,9 +263,11 @@ def _refine(m: np.ndarray, ycc: np.ndarray, Y, cr, cb, Yb, br, bb, p: dict) -> n
     w_y = dy * dy / (1.0 + vy / p["texture"])
     w_c = p["chroma_weight"] * n2 / (1.0 + vc / p["texture"])
     alpha = (w_y * a_y + w_c * a_c) / np.maximum(w_y + w_c, 1e-3)
-    out = m.copy().reshape(-1)
-    out[unsure[ok]] = alpha[ok] > p["coverage"]
-    return out.reshape(m.shape)
+    crop = m[rs, cs].copy()
+    crop.reshape(-1)[unsure[ok]] = alpha[ok] > p["coverage"]
+    out = m.copy()
+    out[rs, cs] = crop
+    return out
 
 
 def silhouettes(images: np.ndarray, static: SilhouetteStatic) -> np.ndarray:
