@@ -100,6 +100,7 @@ class FitParams:
     hinge: float = 0.05  # knees and elbows: penalise rotation off the parent's local y axis
     foot_sigma: float = 0.04  # metres: the feet seen below loose clothes (foot anchors)
     foot_weight: float = 0.03
+    torso_guard: float = 0.0  # > 0: hull points this deep in the Body/Waist core are not the arms' (off: 1.0 helps plain takes, not kimono)
 
 
 def coarse_points(idx: np.ndarray, pts: np.ndarray, factor: int = 3) -> tuple[np.ndarray, np.ndarray]:
@@ -173,10 +174,28 @@ def core_distances(pts: np.ndarray, Ws: np.ndarray, os_: np.ndarray, secs: np.nd
     return np.stack([shp.section_distance(pts, Ws[s], os_[s], secs[s]) for s in range(len(secs))], axis=1)
 
 
-def assign(pts: np.ndarray, W: np.ndarray, o: np.ndarray, model: BodyModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+_ARMS = (2, 3, 4, 5)
+
+
+def guard_torso(d: np.ndarray, parts: np.ndarray, guard: float) -> np.ndarray:
+    """Core distances ``(N, S)`` with the arms' set to infinity for points deeper than ``guard``
+    in the Body or Waist core: an arm held against the torso must not swallow torso points."""
+    if guard <= 0:
+        return d
+    tor = np.isin(parts, _TORSO)
+    arm = np.isin(parts, _ARMS)
+    inside = d[:, tor].min(axis=1) < guard
+    if not inside.any():
+        return d
+    d = d.copy()
+    d[np.ix_(inside, arm)] = np.inf
+    return d
+
+
+def assign(pts: np.ndarray, W: np.ndarray, o: np.ndarray, model: BodyModel, guard: float = FitParams.torso_guard) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Part index ``(N,)`` (0-based) of the nearest core, the normalised distance, the core index."""
     parts, Ws, os_, secs, _ = cores(model, W, o)
-    d = core_distances(pts, Ws, os_, secs)
+    d = guard_torso(core_distances(pts, Ws, os_, secs), parts, guard)
     s = np.argmin(d, axis=1)
     return parts[s], d[np.arange(len(pts)), s], s
 
@@ -276,7 +295,7 @@ def fit_articulated(
     for it in range(params.n_iter):
         W, o = model.frames(ang, rt)
         parts, Ws, os_, secs, flags = cores(model, W, o)
-        d = core_distances(pts, Ws, os_, secs)
+        d = guard_torso(core_distances(pts, Ws, os_, secs), parts, params.torso_guard)
         sidx = np.argmin(d, axis=1)
         dist = d[np.arange(len(pts)), sidx]
         frac = min(1.0, it / max(params.n_iter - 2, 1))
@@ -399,7 +418,7 @@ def fit_articulated(
         acc += delta
         acc_t += t
     W, o = model.frames(ang, rt)
-    part, dist, _ = assign(pts, W, o, model)
+    part, dist, _ = assign(pts, W, o, model, params.torso_guard)
     return ang, rt, {"assign": part, "dist": dist}
 
 
