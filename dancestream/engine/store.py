@@ -146,10 +146,6 @@ def write_template(store: Any, group: str, ds: xr.Dataset, encoding: dict, attrs
     ds.to_zarr(store_path(store), group=group, mode="w", compute=False, encoding=encoding, consolidated=False)
 
 
-def group_attrs(root: zarr.Group, group: str) -> dict | None:
-    return dict(root[group].attrs) if group in root else None
-
-
 # --------------------------------------------------------------------------- frame I/O
 
 

@@ -59,6 +59,10 @@ class Solid:
         """Points ``(N, 3)`` in the texture frame."""
         return xt(p - self.origin, self.R.T)
 
+    def inside(self, X, Y, Z):
+        """Whether the points lie in the solid (``implicit <= 1``; Frustum overrides)."""
+        return self.implicit(X, Y, Z) <= 1.0
+
 
 @dataclass(eq=False)
 class Ellipsoid(Solid):
@@ -106,9 +110,6 @@ class Ellipsoid(Solid):
         u1 = m[1, 0] * dx + m[1, 1] * dy + m[1, 2] * dz
         u2 = m[2, 0] * dx + m[2, 1] * dy + m[2, 2] * dz
         return u0 * u0 + u1 * u1 + u2 * u2
-
-    def inside(self, X, Y, Z):
-        return self.implicit(X, Y, Z) <= 1.0
 
 
 @dataclass(eq=False)
@@ -175,9 +176,6 @@ class Capsule(Solid):
         s = np.clip((dx * ba[0] + dy * ba[1] + dz * ba[2]) / (ba @ ba), 0.0, 1.0)
         ex, ey, ez = dx - s * ba[0], dy - s * ba[1], dz - s * ba[2]
         return (ex * ex + ey * ey + ez * ez) / (self.r * self.r)
-
-    def inside(self, X, Y, Z):
-        return self.implicit(X, Y, Z) <= 1.0
 
 
 @dataclass(eq=False)
