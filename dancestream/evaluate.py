@@ -161,13 +161,17 @@ def evaluate_store(store: Any, gt: Path, frames: slice | None = None) -> dict[st
             shares.append(float(np.mean(greenish(rgb))) if len(rgb) else 0.0)
         if shares:
             result["colour"] = {"greenish_share_mean": float(np.mean(shares)), "greenish_share_max": float(np.max(shares)), "frames": int(len(fr))}
-    for var in ("provisional", "part"):
-        if "labels" in root and var in root["labels"]:
-            fr = ready("labels")
-            ls = []
-            for f in fr:
-                hull = np.asarray(root["hull/occupancy"][f]) if "hull" in root else np.asarray(root[f"labels/{var}"][f]) > 0
-                ls.append(label_scores(np.asarray(root[f"labels/{var}"][f]), gt_vol("labels", f), hull))
+    label_vars = [v for v in ("provisional", "part") if "labels" in root and v in root["labels"]]
+    if label_vars:
+        fr = ready("labels")
+        scores: dict[str, list] = {v: [] for v in label_vars}
+        for f in fr:  # hull and truth read once per frame for both label variables
+            true = gt_vol("labels", f)
+            hull = np.asarray(root["hull/occupancy"][f]) if "hull" in root else None
+            for var in label_vars:
+                pred = np.asarray(root[f"labels/{var}"][f])
+                scores[var].append(label_scores(pred, true, pred > 0 if hull is None else hull))
+        for var, ls in scores.items():
             if ls:
                 accs = np.array([s["accuracy"] for s in ls])
                 result[f"labels_{var}"] = {
