@@ -2,6 +2,7 @@
 
 Every measurement runs in a fresh Python subprocess with numpy/BLAS/OpenCV pinned to one thread
 (``OMP_NUM_THREADS=1`` etc. and ``cv2.setNumThreads(1)``), so the figures are one-core figures
+(wall clock, and the process's CPU time, which other processes on a shared machine disturb less)
 and the peak memory of one stage is not polluted by another: peak memory is the subprocess's
 ``VmHWM`` (the kernel's peak resident set, as ``getrusage(ru_maxrss)``), reported with the
 baseline (interpreter, libraries and the frame's inputs loaded) so the stage's own share is the
@@ -109,14 +110,16 @@ def worker_stage(args: dict) -> dict:
     t0 = time.perf_counter()
     setup()
     t_setup = time.perf_counter() - t0
-    times = []
+    times, cpu = [], []
     n = int(args["frames"])
     for i in range(n):
         f = i % len(data["images"])
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         run(f)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     return {"setup_s": t_setup, "ms_per_frame": [1e3 * t for t in times], "median_ms": 1e3 * float(np.median(times)),
+            "cpu_ms_per_frame": [1e3 * t for t in cpu], "median_cpu_ms": 1e3 * float(np.median(cpu)),
             "baseline_mb": base, "peak_mb": _peak_mb()}
 
 
@@ -195,12 +198,15 @@ def _stage_section(stage: str) -> Callable[[BenchContext], dict]:
         res = {
             "median_ms": fast["median_ms"], "plain_median_ms": plain["median_ms"],
             "speedup": plain["median_ms"] / max(fast["median_ms"], 1e-9),
+            "median_cpu_ms": fast["median_cpu_ms"], "plain_median_cpu_ms": plain["median_cpu_ms"],
+            "cpu_speedup": plain["median_cpu_ms"] / max(fast["median_cpu_ms"], 1e-9),
             "setup_s": fast["setup_s"],
             "peak_mb": fast["peak_mb"], "baseline_mb": fast["baseline_mb"],
             "plain_peak_mb": plain["peak_mb"], "plain_baseline_mb": plain["baseline_mb"],
             "frames": bc.frames, "plain_frames": bc.ref_frames,
         }
         bc.echo(f"{stage:<11} {res['median_ms']:9.2f} ms/frame (plain {res['plain_median_ms']:9.1f}, x{res['speedup']:.0f})"
+                f"  CPU {res['median_cpu_ms']:.2f} ms (plain {res['plain_median_cpu_ms']:.1f}, x{res['cpu_speedup']:.0f})"
                 f"  set-up {res['setup_s']:5.2f} s  peak {res['peak_mb']:6.0f} MB (baseline {res['baseline_mb']:.0f},"
                 f" plain {res['plain_peak_mb']:.0f})")
         return res

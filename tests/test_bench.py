@@ -17,7 +17,8 @@ def test_run_bench_smoke(tiny_take, tmp_path):
     assert json.loads(out.read_text()) == json.loads(json.dumps(res))
     for stage in ("silhouette", "hull", "colour"):
         r = res[stage]
-        for key in ("median_ms", "plain_median_ms", "speedup", "setup_s", "peak_mb", "baseline_mb", "plain_peak_mb"):
+        for key in ("median_ms", "plain_median_ms", "speedup", "median_cpu_ms", "plain_median_cpu_ms", "cpu_speedup",
+                    "setup_s", "peak_mb", "baseline_mb", "plain_peak_mb"):
             assert key in r and r[key] >= 0, (stage, key)
         assert r["peak_mb"] >= r["baseline_mb"] > 10
     sc = res["scaling"]

@@ -147,3 +147,28 @@ def test_stage_protocol_and_params():
     for bad in ({"threshold": -3}, {"window": 4}, {"refine": "no"}, {"colour": 1}, {"shadow_min": 1.5}):
         with pytest.raises(GraphError, match="silhouette.chroma"):
             ChromaSilhouette(**bad)
+
+
+def test_all_cameras_at_once_equal_one_by_one(plain_take):
+    # the stage batches the coarse test and the scattered-pixel steps over the cameras
+    from dancestream.stages.silhouette import SilhouetteStatic, silhouettes
+
+    cams, bg, imgs, _, _ = plain_take
+    bgs = [Background.from_rgb(b) for b in bg]
+    both = silhouettes(imgs[0], SilhouetteStatic(bgs, {}))
+    assert both.any() and np.array_equal(both, np.stack([chroma_mask(imgs[0, c], bgs[c]) for c in range(len(cams))]))
+
+
+def test_euler_number_counts_components_minus_holes():
+    from dancestream.stages.silhouette import clean_mask, euler_number8
+
+    rng = np.random.default_rng(2)
+    for _ in range(40):
+        m = cv2.GaussianBlur(rng.random((30, 40)).astype(np.float32), (0, 0), rng.uniform(0.7, 2.5)) > 0.5
+        m8 = m.astype(np.uint8)
+        n8 = cv2.connectedComponents(m8, connectivity=8)[0] - 1
+        n4, _, st, _ = cv2.connectedComponentsWithStats(1 - m8, connectivity=4)
+        holes = sum(1 for k in range(1, n4) if st[k, 0] > 0 and st[k, 1] > 0 and st[k, 0] + st[k, 2] < 40 and st[k, 1] + st[k, 3] < 30)
+        assert euler_number8(m8) == n8 - holes
+        filled = clean_mask(m, 0, 1000)  # every hole filled, nothing else changed
+        assert (filled >= m).all() and euler_number8(filled.astype(np.uint8)) == n8

@@ -12,7 +12,8 @@ exposure-balanced per camera (gains from the backgrounds and from each frame's b
 the candidate closest to the candidates' mean is kept (the published rule). A voxel no camera
 sees within the tolerance takes the least-occluded camera's candidate (within
 ``fallback_tolerance``); one with no usable candidate at all takes the colour of the nearest
-coloured surface voxel (``fill``).
+coloured surface voxel (``fill``). The output grids are allocated lazily (only the pages written
+cost anything) and rows are gathered with ``np.take`` (faster than fancy indexing of rows).
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from scipy.spatial import cKDTree
 
 from dancestream.engine.stage import Context, FrameStage, Var
 from dancestream.errors import GraphError
+from dancestream.stages.hull import zeros_lazy
 from dancestream.stages.projection import _rotation, project_camera_coords
 
 #: BT.601 full-range YCrCb (what cv2.COLOR_RGB2YCrCb computes), rows Y, Cr, Cb
@@ -52,7 +54,7 @@ class ColourStatic:
 def surface(occupancy: np.ndarray) -> np.ndarray:
     """Occupied voxels with at least one empty 6-neighbour (outside the grid is empty)."""
     occ = np.asarray(occupancy, dtype=bool)
-    out = np.zeros_like(occ)
+    out = np.zeros(occ.shape, dtype=bool)  # (calloc: zeros_like writes every byte)
     box = _bbox(occ)
     if box is None:
         return out
@@ -142,7 +144,11 @@ def _frame_gains(images: np.ndarray, masks: np.ndarray, static: "ColourStatic") 
     """Exposure of each camera's frame relative to its background image, from the backdrop outside
     the silhouette (a 1-in-16 sample; the upper quartile of the ratios, since shadows only darken)."""
     C, H, W = masks.shape
-    y = images[:, ::4, ::4].reshape(C, -1, 3).astype(np.float32) @ _YCRCB[0]
+    if H % 4 == 0 and W % 4 == 0:  # every 4th pixel (cv2.resize: a strided numpy copy is slower)
+        sub = np.stack([cv2.resize(images[c], (W // 4, H // 4), interpolation=cv2.INTER_NEAREST) for c in range(C)])
+    else:
+        sub = images[:, ::4, ::4]
+    y = sub.reshape(C, -1, 3).astype(np.float32) @ _YCRCB[0]
     yb = static.background_luma.reshape(C, H, W)[:, ::4, ::4].reshape(C, -1)
     keep = ~masks[:, ::4, ::4].reshape(C, -1) & (yb > 20)
     out = np.ones(C, np.float32)
@@ -177,20 +183,23 @@ def depth_slack(u: np.ndarray, v: np.ndarray, depth: np.ndarray, height: int,
     with np.errstate(invalid="ignore"):
         fu, fv = np.floor(u), np.floor(v)
         ok = (fu >= -1) & (fu < width) & (fv >= -1) & (fv < height)
-    idx = np.flatnonzero(ok)
-    c0 = fu[idx].astype(np.int32)
-    r0 = fv[idx].astype(np.int32)
-    d = depth[idx]
+    if ok.all():  # the usual case (hull voxels project inside every image): no gathers
+        idx = np.arange(len(ok))
+        c0, r0, d, uu, vv = fu.astype(np.int32), fv.astype(np.int32), depth, u, v
+    else:
+        idx = np.flatnonzero(ok)
+        c0, r0, d, uu, vv = fu[idx].astype(np.int32), fv[idx].astype(np.int32), depth[idx], u[idx], v[idx]
     w2 = width + 2
     zbuf = np.full((height + 2) * w2, np.inf, dtype=np.float32)
     np.minimum.at(zbuf, (r0 + 1) * w2 + (c0 + 1), d)
     # the 2x2 splat: pixel (r, c) takes the nearest voxel whose floor position is (r-1..r, c-1..c)
     zbuf = cv2.erode(zbuf.reshape(height + 2, w2), _SPLAT, anchor=(1, 1), borderType=cv2.BORDER_CONSTANT,
                      borderValue=np.inf).reshape(-1)
-    col = c0 + (u[idx] - c0 >= 0.5)
-    row = r0 + (v[idx] - r0 >= 0.5)
+    col = c0 + (uu - c0 >= 0.5)
+    row = r0 + (vv - r0 >= 0.5)
     inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
-    idx, row, col, d = idx[inside], row[inside], col[inside], d[inside]
+    if not inside.all():
+        idx, row, col, d = idx[inside], row[inside], col[inside], d[inside]
     slack = d - zbuf[(row + 1) * w2 + (col + 1)]
     return idx, row * width + col, slack
 
@@ -219,8 +228,8 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
     """
     occ = np.asarray(occupancy, dtype=bool)
     X, Y, Z = occ.shape
-    rgb = np.zeros((X, Y, Z, 3), dtype=np.uint8)
-    surf = np.zeros_like(occ)
+    rgb = zeros_lazy((X, Y, Z, 3), np.uint8)
+    surf = zeros_lazy(occ.shape, bool)
     box = _bbox(occ)
     if box is None:
         return rgb, surf, {"n_surface": 0, "uncoloured": 0}
@@ -244,8 +253,6 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
     # cameras run along contiguous rows
     pair_vox, pair_col = [], []
     slack = np.full((C, N), np.inf, dtype=np.float32)
-    pair_of = np.full((C, N), -1, dtype=np.int64)
-    offset = 0
     for c, cam in enumerate(static.cameras):
         xc, yc, zc = cam_xyz[c]
         u, v = project_camera_coords(cam, xc, yc, zc)
@@ -253,17 +260,15 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
         m8 = masks[c].view(np.uint8) if masks.dtype == bool else masks[c].astype(np.uint8)
         if static.border > 0:
             m8 = cv2.erode(m8, bkernel, borderType=cv2.BORDER_CONSTANT, borderValue=0)
-        ok = (m8.reshape(-1)[p] > 0) & (sl_ <= static.fallback_tolerance)
+        ok = np.flatnonzero((m8.reshape(-1)[p] > 0) & (sl_ <= static.fallback_tolerance))
         seen, p, sl_ = seen[ok], p[ok], sl_[ok]
-        col = images[c].reshape(-1, 3)[p].astype(np.float32)
+        col = np.take(images[c].reshape(-1, 3), p, axis=0).astype(np.float32)  # (take: faster than [p] for rows)
         if static.background_distance > 0:
-            fg = ~backdrop_like(col, static.background_crcb[c][:, p], static.background_distance)
-            seen, col, sl_ = seen[fg], col[fg], sl_[fg]
+            fg = np.flatnonzero(~backdrop_like(col, static.background_crcb[c][:, p], static.background_distance))
+            seen, col, sl_ = seen[fg], np.take(col, fg, axis=0), sl_[fg]
         pair_vox.append(seen)
         pair_col.append(col * (static.gain[c] / frame_gains[c]))
         slack[c, seen] = sl_
-        pair_of[c, seen] = offset + np.arange(len(seen))
-        offset += len(seen)
     valid = slack <= static.depth_tolerance
     # voxels no camera sees within the tolerance: the least occluded camera's candidate
     lone = np.flatnonzero(~valid.any(axis=0))
@@ -283,20 +288,24 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
         mean = np.bincount(vox_u, weights=x, minlength=N).astype(np.float32) * ninv
         e = x - mean[vox_u]
         d2 += e * e
-    dist = np.full((C, N), np.inf, dtype=np.float32)
-    dist[cams_of[use], vox_u] = d2
-    best = pair_of[np.argmin(dist, axis=0), np.arange(N)]
+    # per voxel the candidate closest to the mean (ties: the first camera, pairs being camera-major)
+    dmin = np.full(N, np.inf, dtype=np.float32)
+    np.minimum.at(dmin, vox_u, d2)
+    tie = d2 == dmin[vox_u]
+    best = np.full(N, len(cols), dtype=np.int64)
+    np.minimum.at(best, vox_u[tie], use[tie])
     coloured = n > 0
     out = np.zeros((N, 3), dtype=np.uint8)
-    out[coloured] = np.clip(np.rint(cols[best[coloured]]), 0, 255).astype(np.uint8)
+    out[coloured] = np.clip(np.rint(np.take(cols, best[coloured], axis=0)), 0, 255).astype(np.uint8)
     lone = ~coloured
     if static.fill and lone.any() and coloured.any():
         # surface voxels no camera sees usably take the colour of the nearest coloured one
         tree = cKDTree(ijk[coloured].astype(np.float32), balanced_tree=False, compact_nodes=False)
         d, near = tree.query(ijk[lone].astype(np.float32), k=1, eps=1.0, distance_upper_bound=8.0)
         got = np.isfinite(d)
-        out[np.flatnonzero(lone)[got]] = out[coloured][near[got]]
-    rgb.reshape(-1, 3)[flat] = out
+        src = np.take(np.flatnonzero(coloured), near[got])
+        out.view("V3").reshape(-1)[np.flatnonzero(lone)[got]] = out.view("V3").reshape(-1)[src]
+    rgb.reshape(-1, 3).view("V3").reshape(-1)[flat] = out.view("V3").reshape(-1)  # (3-byte items: one scatter)
     n = n.astype(int)
     return rgb, surf, {"n_surface": int(N), "uncoloured": int((n == 0).sum())}
 

@@ -7,8 +7,10 @@ no finer test) or *mixed*; only blocks mixed in some camera are refined, and onl
 cameras where they are mixed. Box counts come from summed-area tables (``cv2.integral``). The
 boxes are computed from the real projected voxel centres (:mod:`dancestream.stages.hull_lut`),
 so the result equals projecting every voxel centre and AND-ing the silhouettes. The box levels
-test all (block, camera) pairs still mixed in one vectorised pass; the voxel level goes camera by
-camera, skipping voxels already carved.
+test the (block, camera) pairs still mixed in two vectorised passes (the first third of the
+cameras, then the others for the blocks still alive), reading one 64-bit record per pair and one
+summed-area table of all cameras' lookup images stacked; the voxel level goes camera by camera,
+skipping voxels already carved. The output grid is allocated lazily (:func:`zeros_lazy`).
 
 "Inside the silhouette" for a projected centre is the ``lookup`` rule
 (:func:`dancestream.stages.hull_lut.lookup_index`): by default any of the 4 pixels around the
@@ -16,6 +18,7 @@ projected centre (``"cell"``); ``"pixel"`` reads only the pixel containing it.
 """
 from __future__ import annotations
 
+import mmap
 from typing import Any
 
 import cv2
@@ -23,41 +26,57 @@ import numpy as np
 
 from dancestream.engine.stage import Context, FrameStage, Var
 from dancestream.errors import GraphError
-from dancestream.stages.hull_lut import LOOKUPS, HullLUT, build_lut, cell_masks
+from dancestream.stages.hull_lut import LOOKUPS, HullLUT, build_lut, cell_masks, unpack_boxes
 
 
-def _fill_blocks(out: np.ndarray, origins: np.ndarray, size: int) -> None:
-    """Set the ``size^3`` cubes at voxel ``origins`` ``(n, 3)`` (multiples of ``size``) to True."""
-    if len(origins) == 0:
+def zeros_lazy(shape: tuple[int, ...], dtype) -> np.ndarray:
+    """A zero array on fresh anonymous memory: pages are zeroed by the kernel when first touched,
+    so a large, mostly untouched output grid costs only the pages written (``np.zeros`` may
+    clear the whole block when the allocator reuses freed memory)."""
+    n = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    if n < 1 << 20:
+        return np.zeros(shape, dtype)
+    return np.frombuffer(mmap.mmap(-1, n), dtype=dtype).reshape(shape)
+
+
+def _fill_blocks(out: np.ndarray, lut: HullLUT, blocks: np.ndarray, first: np.ndarray, size: int) -> None:
+    """Set the voxels of Morton sub-blocks of edge ``size`` to True: sub-block ``i`` is the
+    ``size^3`` voxels from Morton index ``first[i]`` of top block ``blocks[i]`` (one flat scatter)."""
+    if len(blocks) == 0:
         return
-    X, Y, Z = out.shape
-    view = out.reshape(X // size, size, Y // size, size, Z // size, size)
-    o = origins // size
-    view[o[:, 0], :, o[:, 1], :, o[:, 2], :] = True
+    run = np.arange(size**3)
+    out.reshape(-1)[(lut.origin_flat[blocks][:, None] + lut.local_flat[first[:, None] + run]).reshape(-1)] = True
 
 
-def _box_level(lv, ids: np.ndarray, mixed: np.ndarray, sat: np.ndarray, sat_off: np.ndarray, W1: int,
-               keep: bool) -> np.ndarray:
-    """Test all (camera, block) pairs still mixed at a box level at once; returns ``dead``.
+def _box_level(lv, ids: np.ndarray, mixed: np.ndarray, sat: np.ndarray, W1: int, keep: bool,
+               passes: list[np.ndarray]) -> np.ndarray:
+    """Test the (camera, block) pairs still mixed at a box level; returns ``dead``.
 
-    ``mixed`` is camera-major ``(C, n)``: its nonzero pairs come camera by camera, so each
-    camera's table is read in one sweep.
+    ``mixed`` ``(C, n)`` is updated in place. The cameras are tested in ``passes`` (arrays of
+    camera indices): each pass tests all its cameras' pairs in one vectorised sweep, skipping
+    the blocks an earlier pass carved.
     """
     n = len(ids)
-    pair = np.flatnonzero(mixed)
-    cams, rows = np.divmod(pair, n)
-    key = cams * lv.p00.shape[1] + ids[rows]
-    p00 = lv.p00.reshape(-1)[key] + sat_off[cams]
-    w = lv.w.reshape(-1)[key].astype(np.int32)
-    p10 = p00 + lv.h.reshape(-1)[key].astype(np.int32) * W1
-    cnt = (sat[p10 + w] + sat[p00]) - (sat[p00 + w] + sat[p10])
-    if keep:
-        empty, full = cnt == lv.special.reshape(-1)[key], cnt == lv.area.reshape(-1)[key]
-    else:
-        empty, full = cnt == 0, cnt == lv.special.reshape(-1)[key]
-    mixed.reshape(-1)[pair[full]] = False
+    N = lv.rec.shape[1]
     dead = np.zeros(n, dtype=bool)
-    dead[rows[empty]] = True
+    for i, cams_sel in enumerate(passes):
+        sub = mixed[cams_sel]
+        if i:
+            sub &= ~dead
+        pair = np.flatnonzero(sub)
+        counts = np.count_nonzero(sub, axis=1)
+        local = np.repeat(np.arange(len(cams_sel), dtype=np.int64) * n, counts)
+        rows = pair - local
+        cams = np.repeat(cams_sel, counts)
+        p00, h, w, alls = unpack_boxes(lv.rec.reshape(-1)[cams * N + ids[rows]])
+        p10 = p00 + h * W1
+        cnt = (sat[p10 + w] + sat[p00]) - (sat[p00 + w] + sat[p10])
+        if keep:  # off-image voxels count as inside: empty needs every voxel on the image
+            empty, full = (cnt == 0) & alls, cnt == h * w
+        else:  # off-image voxels are carved: full needs every voxel on the image
+            empty, full = cnt == 0, (cnt == h * w) & alls
+        mixed.reshape(-1)[cams[full] * n + rows[full]] = False  # (flat: 2-d fancy indexing is slow)
+        dead[rows[empty]] = True
     mixed[:, dead] = False
     return dead
 
@@ -65,7 +84,7 @@ def _box_level(lv, ids: np.ndarray, mixed: np.ndarray, sat: np.ndarray, sat_off:
 def _voxel_level(lut: HullLUT, ids: np.ndarray, mixed: np.ndarray, flat: np.ndarray) -> np.ndarray:
     """Test voxels camera by camera (skipping those already carved); returns ``dead``."""
     dead = np.zeros(len(ids), dtype=bool)
-    nvox = lut.block**3
+    shift = 3 * (lut.block.bit_length() - 1)  # log2(block^3)
     hw = flat.shape[1] - 1
     for c in lut.order:
         sub = np.flatnonzero(mixed[c] & ~dead)
@@ -73,7 +92,7 @@ def _voxel_level(lut: HullLUT, ids: np.ndarray, mixed: np.ndarray, flat: np.ndar
             continue
         b = ids[sub]
         off = lut.offsets[c][b]
-        pix = lut.base[c][b // nvox] + off.astype(np.int32)
+        pix = lut.base[c][b >> shift] + off.astype(np.int32)
         pix[off == np.iinfo(off.dtype).max] = hw
         dead[sub[flat[c][pix] == 0]] = True
     return dead
@@ -104,21 +123,27 @@ def carve(masks: np.ndarray, lut: HullLUT) -> np.ndarray:
     if lut.lookup == "cell":
         masks = cell_masks(masks)
     m8 = np.ascontiguousarray(masks).view(np.uint8)
-    sat = np.concatenate([cv2.integral(m8[c], sdepth=cv2.CV_32S).reshape(-1) for c in range(C)])
-    sat_off = np.arange(C, dtype=np.int32) * ((H + 1) * (W + 1))
+    # one summed-area table over the cameras' lookup images stacked vertically: a box within one
+    # camera's rows counts only that camera's pixels (the rows above cancel out)
+    sat = cv2.integral(m8.reshape(C * H, W), sdepth=cv2.CV_32S).reshape(-1)
+    # box levels: the first third of the cameras (the most different views) for every block, then
+    # the others for the blocks still alive
+    first = max(1, -(-C // 3))
+    passes = [p for p in (lut.order[:first], lut.order[first:]) if len(p)]
     flat = np.empty((C, H * W + 1), dtype=np.uint8)
     flat[:, : H * W] = m8.reshape(C, -1)
     flat[:, H * W] = 1 if lut.keep_outside else 0
     keep = lut.keep_outside
-    out = np.zeros(lut.padded, dtype=bool)
+    out = zeros_lazy(lut.padded, bool)
     B = lut.block
     if lut.group is not None:
         ids = np.arange(len(lut.members), dtype=np.int64)
         mixed = np.ones((C, len(ids)), dtype=bool)
-        dead = _box_level(lut.group, ids, mixed, sat, sat_off, W + 1, keep)
+        dead = _box_level(lut.group, ids, mixed, sat, W + 1, keep, passes)
         done = ~np.logical_or.reduce(mixed, axis=0)
         full = lut.members[ids[done & ~dead]].reshape(-1)
-        _fill_blocks(out, lut.origin[full[full >= 0]], B)
+        full = full[full >= 0]
+        _fill_blocks(out, lut, full, np.zeros(len(full), np.int64), B)
         rows = lut.members[ids[~done]]
         mixed = np.repeat(mixed[:, ~done], rows.shape[1], axis=1)
         rows = rows.reshape(-1)
@@ -131,18 +156,18 @@ def carve(masks: np.ndarray, lut: HullLUT) -> np.ndarray:
     for li, size in enumerate(lut.sizes):
         if len(ids) == 0:
             break
-        nsub = (B // size) ** 3
+        nsub = (B // size) ** 3  # a power of two: sub-block k, j of an id is id >> log2(nsub), id & (nsub - 1)
         if size == 1:
+            shift = nsub.bit_length() - 1
             dead = _voxel_level(lut, ids, mixed, flat)
-            k, j = np.divmod(ids[~dead], nsub)
-            out.reshape(-1)[lut.origin_flat[k] + lut.local_flat[j]] = True
+            alive = ids[~dead]
+            out.reshape(-1)[lut.origin_flat[alive >> shift] + lut.local_flat[alive & (nsub - 1)]] = True
             break
-        dead = _box_level(lut.levels[li], ids, mixed, sat, sat_off, W + 1, keep)
+        dead = _box_level(lut.levels[li], ids, mixed, sat, W + 1, keep, passes)
         done = ~np.logical_or.reduce(mixed, axis=0)
         fin = ids[done & ~dead]
         if len(fin):
-            k, j = np.divmod(fin, nsub)
-            _fill_blocks(out, lut.origin[k] + lut.local[size][j], size)
+            _fill_blocks(out, lut, fin >> (nsub.bit_length() - 1), (fin & (nsub - 1)) * size**3, size)
         ids, mixed = ids[~done], mixed[:, ~done]
         r = (size // lut.sizes[li + 1]) ** 3
         ids = (ids[:, None] * r + np.arange(r)).reshape(-1)

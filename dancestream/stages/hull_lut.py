@@ -6,8 +6,8 @@ contiguous run and the children of sub-block ``n`` are ``n * r + arange(r)``. Ab
 blocks, *groups* of ``g^3`` top blocks form one more level. For every camera and every block of
 every level the table keeps the bounding box of the pixels of the block's voxel centres —
 computed from the actual projected centres, so it is exact under lens distortion — as a corner
-index into the camera's summed-area table and a height and width, plus the pixel count meaning
-"full" (or "empty" in keep mode); at the voxel level it keeps each voxel centre's pixel as a
+index into the camera's summed-area table, a height and width and whether every voxel is on the
+image, packed in one 64-bit record; at the voxel level it keeps each voxel centre's pixel as a
 16-bit offset from its top block's box corner (about 2 bytes per voxel and camera). Only top
 blocks that can ever be occupied are kept (in carve mode: blocks with at least one voxel centre
 inside every image).
@@ -16,7 +16,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from dancestream.stages.projection import _rotation, project_camera_coords
@@ -39,23 +38,35 @@ def morton_offsets(block: int) -> np.ndarray:
 class Level:
     """Blocks of one level, per camera: the pixel box of each block's voxel centres.
 
-    ``p00[c, n]``: flat index ``r0 * (W + 1) + c0`` of the box's top-left corner in camera
-    ``c``'s summed-area table (``W`` the lookup image width); ``h``, ``w``: box height and width
-    (0 when no voxel of the block is on the image). ``special[c, n]``: carve mode, the count
-    meaning "full" (box area, or -1 when a voxel is off the image); keep mode, the count meaning
-    "empty" (0, or -1 when a voxel is off the image). ``area`` (keep mode only): box area.
+    One 64-bit record per camera and block (:func:`pack_boxes`), so testing a block reads one
+    cache line and the 8 children of a block are 64 contiguous bytes: the low 32 bits hold
+    ``p00``, the flat index ``(c * H + r0) * (W + 1) + c0`` of the box's top-left corner in the
+    summed-area table of the cameras' lookup images ``(H, W)`` stacked vertically; the high 32
+    bits the box height ``h`` (bits 0-14) and width ``w`` (bits 15-29), 0 when no voxel of the
+    block is on the image, and bit 30 set when every voxel of the block is on the image.
     """
 
     size: int
-    p00: np.ndarray  # (C, N) int32
-    h: np.ndarray  # (C, N) uint8 or uint16
-    w: np.ndarray  # (C, N) uint8 or uint16 (uint16 for the Morton levels)
-    special: np.ndarray  # (C, N) int32
-    area: np.ndarray | None
+    rec: np.ndarray  # (C, N) uint64
 
     @property
     def nbytes(self) -> int:
-        return sum(x.nbytes for x in (self.p00, self.h, self.w, self.special) + ((self.area,) if self.area is not None else ()))
+        return self.rec.nbytes
+
+
+def pack_boxes(p00: np.ndarray, h: np.ndarray, w: np.ndarray, alls: np.ndarray) -> np.ndarray:
+    """The 64-bit records of :class:`Level` (``h``, ``w`` < 2^15: the pixel rows/cols are int16)."""
+    hi = h.astype(np.uint64) | (w.astype(np.uint64) << np.uint64(15)) | (alls.astype(np.uint64) << np.uint64(30))
+    return (hi << np.uint64(32)) | p00.astype(np.uint32).astype(np.uint64)
+
+
+def unpack_boxes(rec: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(p00, h, w, alls)`` (int32, int32, int32, bool) of :class:`Level` records."""
+    hi = (rec >> np.uint64(32)).astype(np.uint32)
+    p00 = rec.astype(np.uint32).view(np.int32)
+    h = (hi & np.uint32(0x7FFF)).view(np.int32)
+    w = ((hi >> np.uint32(15)) & np.uint32(0x7FFF)).view(np.int32)
+    return p00, h, w, (hi >> np.uint32(30)) != 0
 
 
 @dataclass
@@ -134,39 +145,23 @@ def _merge_stats(st: np.ndarray) -> np.ndarray:
     return out
 
 
-def _tables(st: np.ndarray, width: int, keep: bool):
-    """``(p00, h, w, special, area)`` from box statistics ``(N, 6)`` (int16 or int32; see :class:`Level`)."""
+def _tables(st: np.ndarray, height: int, width: int, cam: int) -> np.ndarray:
+    """Records (:func:`pack_boxes`) from box statistics ``(N, 6)`` (int16 or int32) of camera
+    ``cam``."""
     some = st[:, 4] > 0
     if some.all():
         r0, c0, r1, c1 = (st[:, i].astype(np.int32) for i in range(4))
     else:
         r0, c0, r1, c1 = (np.where(some, st[:, i], 0).astype(np.int32) for i in range(4))
-    h, w = r1 - r0, c1 - c0
-    area = h * w
-    alls = st[:, 4] == st[:, 5]
-    special = np.where(alls, 0 if keep else area, -1).astype(np.int32)
-    small = np.uint8 if max(int(h.max(initial=0)), int(w.max(initial=0))) < 256 else np.uint16
-    return r0 * (width + 1) + c0, h.astype(small), w.astype(small), special, area if keep else None
+    return pack_boxes((cam * height + r0) * (width + 1) + c0, r1 - r0, c1 - c0, st[:, 4] == st[:, 5])
 
 
-def _empty_level(size: int, C: int, n: int, keep: bool) -> Level:
-    return Level(size, np.empty((C, n), np.int32), np.empty((C, n), np.uint16), np.empty((C, n), np.uint16),
-                 np.empty((C, n), np.int32), np.empty((C, n), np.int32) if keep else None)
+def _empty_level(size: int, C: int, n: int) -> Level:
+    return Level(size, np.empty((C, n), np.uint64))
 
 
-def _fill_level(lv: Level, c: int, st: np.ndarray, width: int, keep: bool) -> None:
-    p00, h, w, special, area = _tables(st, width, keep)
-    lv.p00[c], lv.h[c], lv.w[c], lv.special[c] = p00, h, w, special
-    if keep:
-        lv.area[c] = area
-
-
-def _level(size: int, stats: list[np.ndarray], width: int, keep: bool) -> Level:
-    tabs = [_tables(st, width, keep) for st in stats]
-    small = np.uint16 if any(t[1].dtype == np.uint16 or t[2].dtype == np.uint16 for t in tabs) else np.uint8
-    return Level(size, np.stack([t[0] for t in tabs]), np.stack([t[1] for t in tabs]).astype(small),
-                 np.stack([t[2] for t in tabs]).astype(small), np.stack([t[3] for t in tabs]),
-                 np.stack([t[4] for t in tabs]) if keep else None)
+def _level(size: int, stats: list[np.ndarray], height: int, width: int) -> Level:
+    return Level(size, np.stack([_tables(st, height, width, c) for c, st in enumerate(stats)]))
 
 
 def camera_order(cameras: list) -> np.ndarray:
@@ -289,6 +284,8 @@ def build_lut(cameras: list, grid, block: int = 8, group: int = 4, keep_outside:
     if any((c.height, c.width) != (H0, W0) for c in cameras):
         raise ValueError("all cameras must have the same image size")
     H, W = (H0 + 1, W0 + 1) if lookup == "cell" else (H0, W0)  # the lookup image
+    if len(cameras) * H * (W + 1) >= 2**31:
+        raise ValueError(f"{len(cameras)} cameras of {W0}x{H0} pixels: the summed-area tables exceed 32-bit indices")
     local = morton_offsets(block)
     nvox = block**3
     bxyz = np.stack(np.unravel_index(np.arange(int(np.prod(nb))), nb), axis=1).astype(np.int64)
@@ -337,7 +334,7 @@ def build_lut(cameras: list, grid, block: int = 8, group: int = 4, keep_outside:
     offsets = []
     base = np.empty((C, K), dtype=np.int32)
     nlev = len(sizes) - 1
-    levels = [_empty_level(sizes[li], C, K * (block // sizes[li]) ** 3, keep_outside) for li in range(nlev)]
+    levels = [_empty_level(sizes[li], C, K * (block // sizes[li]) ** 3) for li in range(nlev)]
     top_stats: list[np.ndarray] = []
     for c in range(C):
         ids, off, base_c, st = per_cam.pop(c)
@@ -352,7 +349,7 @@ def build_lut(cameras: list, grid, block: int = 8, group: int = 4, keep_outside:
         for li in range(nlev - 1, -1, -1):
             if li < nlev - 1:
                 st = _merge_stats(st.reshape(-1, 8, 6))
-            _fill_level(levels[li], c, st, W, keep_outside)
+            levels[li].rec[c] = _tables(st, H, W, c)
         del ids
         if nlev:
             top_stats.append(st)
@@ -371,7 +368,7 @@ def build_lut(cameras: list, grid, block: int = 8, group: int = 4, keep_outside:
         for c in range(C):
             st = np.concatenate([top_stats[c], np.array([[_BIG, _BIG, -1, -1, 0, 0]], dtype=np.int32)])
             gst.append(_merge_stats(st[members]))
-        grp = _level(block * group, gst, W, keep_outside)
+        grp = _level(block * group, gst, H, W)
     locs = {s: local[:: s**3] for s in sizes}
     origin = (bxyz[final] * block).astype(np.int32)
     Y, Z = padded[1], padded[2]

@@ -21,7 +21,12 @@
    discounted where the foreground is textured (``texture``); pixels with coverage above
    ``coverage`` are foreground.
 
-Everything is computed inside the bounding box of a coarse half-resolution chroma test.
+Everything is computed inside the bounding box of a coarse half-resolution chroma test, with
+integer arithmetic on the uint8 YCrCb planes where the test allows it. The steps on scattered
+pixels (the shadow test, only where the chroma differs and the luma is in range; the coverage of
+the uncertain outline pixels) run once for all cameras of a frame; the hole labelling runs only
+when the Euler number says there are holes. The result is the same as computing each step on
+the whole image, camera by camera.
 """
 from __future__ import annotations
 
@@ -56,22 +61,39 @@ DEFAULTS: dict[str, Any] = {
 
 @dataclass
 class Background:
-    """One camera's background, precomputed for :func:`chroma_mask` (planar float32)."""
+    """One camera's background, precomputed for :func:`chroma_mask`."""
 
-    y: np.ndarray  # (H, W) luma
-    cr: np.ndarray  # (H, W) Cr - 128
-    cb: np.ndarray  # (H, W) Cb - 128
-    ur: np.ndarray  # (H, W) cr / (cr^2 + cb^2): projection onto the shadow line
-    ub: np.ndarray  # (H, W) cb / (cr^2 + cb^2)
+    y: np.ndarray  # (H, W) float32 luma
+    cr: np.ndarray  # (H, W) float32 Cr - 128
+    cb: np.ndarray  # (H, W) float32 Cb - 128
+    ur: np.ndarray  # (H, W) float32 cr / (cr^2 + cb^2): projection onto the shadow line
+    ub: np.ndarray  # (H, W) float32 cb / (cr^2 + cb^2)
     half: np.ndarray  # (H/2, W/2, 3) uint8 subsampled YCrCb (coarse test)
+    ycc: np.ndarray | None = None  # (H, W, 3) uint8 YCrCb
+    y8: np.ndarray | None = None  # (H, W) uint8 luma
     _bounds: dict = field(default_factory=dict, repr=False)
 
     def luma_bounds(self, lo: float, hi: float, margin: float) -> tuple[np.ndarray, ...]:
         """Luma of the backdrop scaled by ``lo`` and ``hi`` (shadow / exposure range) and those
-        bounds widened by ``margin`` (beyond them a pixel is foreground whatever its chroma)."""
+        bounds widened by ``margin`` (beyond them a pixel is foreground whatever its chroma),
+        float32, plus the last two as uint8 thresholds for integer luma: ``Y > bright`` iff
+        ``Y > floor(bright)``, ``Y < dark`` iff ``Y < max(ceil(dark), 0)``."""
         key = (lo, hi, margin)
         if key not in self._bounds:
-            self._bounds[key] = (lo * self.y, hi * self.y, lo * self.y - margin, hi * self.y + margin)
+            y_lo, y_hi, y_dark, y_bright = lo * self.y, hi * self.y, lo * self.y - margin, hi * self.y + margin
+            t_bright = np.clip(np.floor(y_bright), 0, 255).astype(np.uint8)  # Y > 255: never
+            t_dark = np.clip(np.ceil(y_dark), 0, 255).astype(np.uint8)  # Y < 0: never
+            self._bounds[key] = (y_lo, y_hi, y_dark, y_bright, t_dark, t_bright)
+        return self._bounds[key]
+
+    def packed(self, lo: float, hi: float, margin: float) -> np.ndarray:
+        """Per-pixel float32 rows ``(H*W, 8)``: cr, cb, ur, ub, lo * y, hi * y, y, 0 (what the
+        shadow test and the refinement read at scattered pixels: one gather per camera)."""
+        key = ("packed", lo, hi, margin)
+        if key not in self._bounds:
+            y_lo, y_hi = self.luma_bounds(lo, hi, margin)[:2]
+            cols = (self.cr, self.cb, self.ur, self.ub, y_lo, y_hi, self.y, np.zeros_like(self.y))
+            self._bounds[key] = np.ascontiguousarray(np.stack([c.reshape(-1) for c in cols], axis=1))
         return self._bounds[key]
 
     @classmethod
@@ -81,7 +103,8 @@ class Background:
         cr, cb = f[..., 1] - 128.0, f[..., 2] - 128.0
         n2 = np.maximum(cr * cr + cb * cb, 1.0)
         return cls(np.ascontiguousarray(f[..., 0]), cr, cb, cr / n2, cb / n2,
-                   cv2.resize(ycc, (ycc.shape[1] // 2, ycc.shape[0] // 2), interpolation=cv2.INTER_NEAREST))
+                   cv2.resize(ycc, (ycc.shape[1] // 2, ycc.shape[0] // 2), interpolation=cv2.INTER_NEAREST), ycc,
+                   np.ascontiguousarray(ycc[..., 0]))
 
 
 @dataclass
@@ -90,6 +113,7 @@ class SilhouetteStatic:
 
     backgrounds: list[Background]
     params: dict
+    halves: np.ndarray | None = None  # (C, H/2, W/2, 3) the backgrounds' halves, stacked
 
 
 def to_ycc(rgb: np.ndarray) -> np.ndarray:
@@ -103,21 +127,40 @@ def chroma_distance(ycc: np.ndarray, background_ycc: np.ndarray) -> np.ndarray:
     return cv2.magnitude(np.ascontiguousarray(d[..., 0]), np.ascontiguousarray(d[..., 1]))
 
 
+_QUAD_CODE = np.array([[1, 2], [4, 8]], np.float32)
+# Gray's bit-quad weights + 2 (as uint8): +1 one pixel set, -1 three set, -2 the two diagonals
+_QUAD_WEIGHT = (np.array([0, 1, 1, 0, 1, 0, -2, -1, 1, -2, 0, -1, 0, -1, -1, 0] + [0] * 240) + 2).astype(np.uint8)
+
+
+def euler_number8(m8: np.ndarray) -> int:
+    """Euler number (components minus holes) of a 0/1 uint8 image with 8-connected foreground
+    and 4-connected background, outside the image being background (Gray's bit-quad counts:
+    ``(Q1 - Q3 - 2 QD) / 4`` over the 2x2 windows)."""
+    p = cv2.copyMakeBorder(m8, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    code = cv2.filter2D(p, cv2.CV_8U, _QUAD_CODE, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)
+    # the last row and column of ``code`` are windows hanging over the zero border: weight 0
+    total = cv2.sumElems(cv2.LUT(code, _QUAD_WEIGHT))[0] - 2 * code.size
+    return int(round(total)) // 4
+
+
 def clean_mask(mask: np.ndarray, min_area: int, hole_area: int) -> np.ndarray:
     """Remove foreground specks smaller than ``min_area`` and fill holes smaller than ``hole_area``.
 
-    Background regions touching the array's edge are never holes.
+    Foreground is 8-connected, background 4-connected; background regions touching the array's
+    edge are never holes. The holes are labelled only when the Euler number says there are some.
     """
     m8 = mask.astype(np.uint8)
+    n_fg = None
     if min_area > 0:
-        n, lab, stats, _ = cv2.connectedComponentsWithStats(m8, connectivity=8, ltype=cv2.CV_32S)
+        n, lab, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(m8, 8, cv2.CV_32S, cv2.CCL_GRANA)
         small = stats[:, cv2.CC_STAT_AREA] < min_area
         small[0] = False
         if small.any():
             keep = ~small
             keep[0] = False
             m8 = keep[lab].view(np.uint8)
-    if hole_area > 0:
+        n_fg = n - 1 - int(small.sum())
+    if hole_area > 0 and (n_fg is None or n_fg != euler_number8(m8)):
         n, lab, stats, _ = cv2.connectedComponentsWithStats(1 - m8, connectivity=4, ltype=cv2.CV_32S)
         H, W = m8.shape
         x, y, w, h = (stats[:, i] for i in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
@@ -132,10 +175,13 @@ def _square(r: int) -> np.ndarray:
     return np.ones((2 * r + 1, 2 * r + 1), np.uint8)
 
 
-def _coarse(ycc: np.ndarray, bg: Background) -> np.ndarray:
-    """Chroma distance at half resolution (every other pixel), float32."""
-    H, W = ycc.shape[:2]
-    h = cv2.resize(ycc, (W // 2, H // 2), interpolation=cv2.INTER_NEAREST)
+def _coarse(image: np.ndarray, bg: Background) -> np.ndarray:
+    """Chroma distance at half resolution (every other pixel), float32.
+
+    The image is subsampled before the colour conversion (the conversion is per pixel, so this
+    equals converting the whole image and subsampling)."""
+    H, W = image.shape[:2]
+    h = to_ycc(cv2.resize(image, (W // 2, H // 2), interpolation=cv2.INTER_NEAREST))
     _, dcr, dcb = cv2.split(cv2.absdiff(h, bg.half))
     return cv2.magnitude(dcr.astype(np.float32), dcb.astype(np.float32))
 
@@ -160,7 +206,8 @@ def auto_threshold(coarse: np.ndarray, p: dict) -> float:
     return float(np.clip(p["noise_factor"] * med, p["min_threshold"], p["max_threshold"]))
 
 
-def chroma_mask(image: np.ndarray, background: Background, **params: Any) -> np.ndarray:
+def chroma_mask(image: np.ndarray, background: Background, coarse: np.ndarray | None = None,
+                **params: Any) -> np.ndarray:
     """Silhouette of one camera image.
 
     Parameters
@@ -168,6 +215,8 @@ def chroma_mask(image: np.ndarray, background: Background, **params: Any) -> np.
     image : (H, W, 3) uint8 RGB
     background : Background
         The camera's background (:meth:`Background.from_rgb`).
+    coarse : (H/2, W/2) float32, optional
+        The half-resolution chroma distance if already computed (:func:`coarse_distances`).
     **params
         As in :data:`DEFAULTS` (see the module docstring).
 
@@ -175,74 +224,134 @@ def chroma_mask(image: np.ndarray, background: Background, **params: Any) -> np.
     -------
     (H, W) bool
     """
-    p = {**DEFAULTS, **params}
-    ycc = to_ycc(image)
-    H, W = ycc.shape[:2]
-    out = np.zeros((H, W), dtype=bool)
-    coarse = _coarse(ycc, background)
-    roi = _roi(coarse, (H, W), p)
-    if roi is None:
-        return out
-    rs, cs = roi
-    Y, cr, cb = (x.astype(np.float32) for x in cv2.split(np.ascontiguousarray(ycc[rs, cs])))
-    cr -= 128.0
-    cb -= 128.0
-    bg = background
-    Yb, br, bb = bg.y[rs, cs], bg.cr[rs, cs], bg.cb[rs, cs]
-    t = auto_threshold(coarse, p) if p["threshold"] is None else float(p["threshold"])
+    return _masks([image], [background], [coarse], {**DEFAULTS, **params})[0]
+
+
+def _split(a: np.ndarray, counts: list[int]) -> list[np.ndarray]:
+    return np.split(a, np.cumsum(counts)[:-1]) if len(counts) > 1 else [a]
+
+
+def _masks(images, backgrounds: list[Background], coarse: list, p: dict) -> list[np.ndarray]:
+    """Silhouettes of several cameras' images; the steps on scattered pixels (the shadow test,
+    the refinement's coverage) run once for all cameras, the image steps camera by camera."""
     lo, hi = p["shadow_min"], p["shadow_max"]
-    dr, db = cr - br, cb - bb
-    differs = (dr * dr + db * db) > t * t
-    # shadow: chroma on the backdrop's line through grey, scaled like the luma
-    s_c = cr * bg.ur[rs, cs] + cb * bg.ub[rs, cs]
-    k = np.clip(s_c, lo, hi)
-    er, eb = cr - k * br, cb - k * bb
-    y_lo, y_hi, y_dark, y_bright = (x[rs, cs] for x in bg.luma_bounds(lo, hi, p["luma_margin"]))
-    shadow = (Y > y_lo) & (Y < y_hi) & (s_c > lo - 0.1) & ((er * er + eb * eb) < p["shadow_tolerance"] ** 2)
-    luma = (Y > y_bright) | (Y < y_dark)
-    m = (differs & ~shadow) | luma
+    outs, cams = [], []
+    for c, (image, bg) in enumerate(zip(images, backgrounds)):
+        image = np.ascontiguousarray(image)
+        H, W = image.shape[:2]
+        outs.append(np.zeros((H, W), dtype=bool))
+        if bg.ycc is None:  # a Background made by an older version
+            bg.ycc = np.ascontiguousarray(np.dstack([bg.y, bg.cr + 128.0, bg.cb + 128.0]).astype(np.uint8))
+            bg.y8 = np.ascontiguousarray(bg.ycc[..., 0])
+        co = _coarse(image, bg) if coarse[c] is None else coarse[c]
+        roi = _roi(co, (H, W), p)
+        if roi is None:
+            continue
+        rs, cs = roi
+        ycc = to_ycc(np.ascontiguousarray(image[rs, cs]))  # the region only (per-pixel conversion)
+        t = auto_threshold(co, p) if p["threshold"] is None else float(p["threshold"])
+        # differs: squared chroma distance (exact integers) above t^2 (compared in float32, as t * t)
+        d = cv2.absdiff(ycc, np.ascontiguousarray(bg.ycc[rs, cs]))
+        d2 = cv2.transform(cv2.LUT(d, _SQUARES), _CHROMA_SUM)
+        differs = cv2.compare(d2, float(np.floor(np.float32(t * t))), cv2.CMP_GT)
+        # luma: far brighter or darker than any lit or shadowed backdrop (integer thresholds)
+        t_dark, t_bright = bg.luma_bounds(lo, hi, p["luma_margin"])[4:]
+        Y8 = cv2.extractChannel(ycc, 0)
+        luma = cv2.bitwise_or(cv2.compare(Y8, np.ascontiguousarray(t_bright[rs, cs]), cv2.CMP_GT),
+                              cv2.compare(Y8, np.ascontiguousarray(t_dark[rs, cs]), cv2.CMP_LT))
+        cand = np.flatnonzero(np.greater(differs, luma))  # (0/255 masks: differs and not luma)
+        rr, cc = np.divmod(cand, cs.stop - cs.start)
+        g = (rr + rs.start) * W + (cc + cs.start)  # flat index in the full image
+        cams.append(dict(c=c, rs=rs, cs=cs, ycc=ycc, Y8=Y8, m8=cv2.bitwise_or(differs, luma), cand=cand,
+                         px=np.take(ycc.reshape(-1, 3), cand, axis=0),
+                         bgp=np.take(bg.packed(lo, hi, p["luma_margin"]), g, axis=0)))
+    if not cams:
+        return outs
+    # shadow (only where it matters: chroma differs, luma within range), all cameras at once:
+    # chroma on the backdrop's line through grey, scaled like the luma
+    px = np.concatenate([k["px"] for k in cams]).astype(np.float32)
+    bgp = np.concatenate([k["bgp"] for k in cams])
+    Yc, cr, cb = px[:, 0], px[:, 1] - 128.0, px[:, 2] - 128.0
+    br, bb = bgp[:, 0], bgp[:, 1]
+    s_c = cr * bgp[:, 2] + cb * bgp[:, 3]
+    k_ = np.clip(s_c, lo, hi)
+    er, eb = cr - k_ * br, cb - k_ * bb
+    shadow = (Yc > bgp[:, 4]) & (Yc < bgp[:, 5]) & (s_c > lo - 0.1) & ((er * er + eb * eb) < p["shadow_tolerance"] ** 2)
+    for k, sh in zip(cams, _split(shadow, [len(k["cand"]) for k in cams])):
+        k["m8"].reshape(-1)[k["cand"][sh]] = 0
+        k["m"] = k["m8"] > 0
     if p["refine"] and p["band"] > 0:
-        m = _refine(m, ycc[rs, cs], Y, cr, cb, Yb, br, bb, p)
-    # clean-up inside the mask's bounding box plus one pixel: components are the same, and a
-    # backdrop region touching that box's edge touches the region's edge or the outside
-    x, y, w, h = cv2.boundingRect(m.view(np.uint8))
-    if w == 0:
-        return out
-    hh, ww = m.shape
-    br_, bc_ = slice(max(y - 1, 0), min(y + h + 1, hh)), slice(max(x - 1, 0), min(x + w + 1, ww))
-    out[rs, cs][br_, bc_] = clean_mask(m[br_, bc_], p["min_area"], p["hole_area"])
-    return out
+        _refine_all(cams, backgrounds, p)
+    for k in cams:
+        # clean-up inside the mask's bounding box plus one pixel: components are the same, and a
+        # backdrop region touching that box's edge touches the region's edge or the outside
+        m = k["m"]
+        x, y, w, h = cv2.boundingRect(m.view(np.uint8))
+        if w == 0:
+            continue
+        hh, ww = m.shape
+        br_, bc_ = slice(max(y - 1, 0), min(y + h + 1, hh)), slice(max(x - 1, 0), min(x + w + 1, ww))
+        outs[k["c"]][k["rs"], k["cs"]][br_, bc_] = clean_mask(m[br_, bc_], p["min_area"], p["hole_area"])
+    return outs
 
 
-def _refine(m: np.ndarray, ycc: np.ndarray, Y, cr, cb, Yb, br, bb, p: dict) -> np.ndarray:
-    """Re-decide the pixels near the outline from the estimated coverage (module docstring)."""
-    m8 = m.view(np.uint8)
+_SQUARES = (np.arange(256, dtype=np.float32) ** 2).reshape(1, 256)
+_CHROMA_SUM = np.array([[0.0, 1.0, 1.0]], np.float32)
+
+
+def _refine_all(cams: list[dict], backgrounds: list[Background], p: dict) -> None:
+    """Re-decide the pixels near the outline from the estimated coverage (module docstring), for
+    the cameras' regions ``cams`` (``m``, ``ycc``, ``Y8``, ``rs``, ``cs``; ``m`` is replaced).
+
+    Window sums come from box filters over each region (contiguous arrays: OpenCV copies strided
+    views slowly), the coverage from their values at the uncertain pixels, all cameras at once."""
     band, w = p["band"], p["window"]
-    sure_fg = cv2.erode(m8, _square(1))
-    near = cv2.dilate(m8, _square(band - 1)) if band > 1 else m8
-    unsure8 = cv2.subtract(near, sure_fg)
-    x, y, bw, bh = cv2.boundingRect(unsure8)
-    if bw == 0:
-        return m
-    # window sums only over the band's bounding box (plus half a window: the windows outside it
-    # are clipped at the region's edge exactly as they would be without the crop)
-    h = w // 2
-    hh, ww = m.shape
-    rs, cs = slice(max(y - h, 0), min(y + bh + h, hh)), slice(max(x - h, 0), min(x + bw + h, ww))
-    sfg = sure_fg[rs, cs]
-    sbg = 1 - cv2.dilate(m8, _square(band))[rs, cs]
-    yc = ycc[rs, cs]
-    unsure = np.flatnonzero(unsure8[rs, cs])
-    fg = cv2.bitwise_and(yc, yc, mask=sfg)
-    yb8 = np.clip(Yb[rs, cs], 0, 255).astype(np.uint8)
-    cnt = cv2.merge([sfg, sbg, yc[..., 0] * sbg, yb8 * sbg])
-    k = (w, w)
+    k_ = (w, w)
 
-    def box(a, sq=False):
-        f = cv2.sqrBoxFilter if sq else cv2.boxFilter
-        return f(a, cv2.CV_32F, k, normalize=False, borderType=cv2.BORDER_CONSTANT).reshape(-1, a.shape[-1])[unsure]
+    def box(a, idx, sq=False):  # window sums (exact integers) at the pixels idx
+        if sq:  # up to w^2 * 255^2
+            s = cv2.sqrBoxFilter(a, cv2.CV_32F, k_, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        else:  # up to w^2 * 255: 16 bits (faster) while w <= 15
+            s = cv2.boxFilter(a, cv2.CV_16U if w <= 15 else cv2.CV_32F, k_, normalize=False,
+                              borderType=cv2.BORDER_CONSTANT)
+        return np.take(s.reshape(-1, a.shape[-1]), idx, axis=0)
 
-    S1, S2, N = box(fg), box(fg, True), box(cnt)  # (n, 3), (n, 3), (n, 4): exact integer sums
+    parts = []
+    for k in cams:
+        m8 = k["m"].view(np.uint8)
+        sure_fg = cv2.erode(m8, _square(1))
+        near = cv2.dilate(m8, _square(band - 1)) if band > 1 else m8
+        unsure8 = cv2.subtract(near, sure_fg)  # 0/1
+        x, y, bw, bh = cv2.boundingRect(unsure8)
+        k["unsure"] = np.zeros(0, np.int64)
+        if bw == 0:
+            continue
+        # window sums over the band's bounding box plus half a window only (the windows outside
+        # it are clipped at the region's edge exactly as they would be without the crop)
+        h = w // 2
+        hh, ww = m8.shape
+        r_, c_ = slice(max(y - h, 0), min(y + bh + h, hh)), slice(max(x - h, 0), min(x + bw + h, ww))
+        cw = c_.stop - c_.start
+        unsure = np.flatnonzero(unsure8[r_, c_].view(bool))
+        ur, uc = np.divmod(unsure, cw)
+        k["unsure"] = (ur + r_.start) * ww + (uc + c_.start)  # in the region
+        bg = backgrounds[k["c"]]
+        rs, cs = k["rs"], k["cs"]
+        crop = lambda a: np.ascontiguousarray(a[r_, c_])  # noqa: E731  (OpenCV copies views slowly)
+        sfg = crop(sure_fg)
+        sbg = 1 - crop(cv2.dilate(m8, _square(band)))
+        ycc = crop(k["ycc"])
+        fg = cv2.bitwise_and(ycc, ycc, mask=sfg)
+        yb8 = np.ascontiguousarray(bg.y8[rs.start + r_.start: rs.start + r_.stop, cs.start + c_.start: cs.start + c_.stop])
+        cnt = cv2.merge([sfg, sbg, crop(k["Y8"]) * sbg, yb8 * sbg])  # (sbg is 0/1)
+        g = (ur + rs.start + r_.start) * bg.y.shape[1] + (uc + cs.start + c_.start)  # flat index in the full image
+        parts.append((k, box(fg, unsure), box(fg, unsure, True), box(cnt, unsure),
+                      np.take(ycc.reshape(-1, 3), unsure, axis=0),
+                      np.take(bg.packed(p["shadow_min"], p["shadow_max"], p["luma_margin"]), g, axis=0)))
+    if not parts:
+        return
+    S1, S2, N, px, bgp = (np.concatenate([q[i] for q in parts]) for i in range(1, 6))
+    S1, N = S1.astype(np.float32), N.astype(np.float32)
     nf = N[:, 0]
     ok = nf > 0.5
     nfi = 1.0 / np.maximum(nf, 1e-3)
@@ -252,9 +361,9 @@ def _refine(m: np.ndarray, ycc: np.ndarray, Y, cr, cb, Yb, br, bb, p: dict) -> n
     vy, vc = var[:, 0], var[:, 1] + var[:, 2]
     s = np.where(N[:, 1] > 0.5, (N[:, 2] + 0.5) / (N[:, 3] + 0.5), 1.0)
     s = np.clip(s, 0.3, 1.3)
-    at = lambda a: a[rs, cs].reshape(-1)[unsure]  # noqa: E731
-    yp, crp, cbp = at(Y), at(cr), at(cb)
-    ybe, bre, bbe = s * at(Yb), s * at(br), s * at(bb)
+    px = px.astype(np.float32)
+    yp, crp, cbp = px[:, 0], px[:, 1] - 128.0, px[:, 2] - 128.0
+    ybe, bre, bbe = s * bgp[:, 6], s * bgp[:, 0], s * bgp[:, 1]
     dy = yf - ybe
     a_y = (yp - ybe) / np.where(np.abs(dy) > 1e-3, dy, 1e-3)
     ecr, ecb = crf - bre, cbf - bbe
@@ -263,16 +372,33 @@ def _refine(m: np.ndarray, ycc: np.ndarray, Y, cr, cb, Yb, br, bb, p: dict) -> n
     w_y = dy * dy / (1.0 + vy / p["texture"])
     w_c = p["chroma_weight"] * n2 / (1.0 + vc / p["texture"])
     alpha = (w_y * a_y + w_c * a_c) / np.maximum(w_y + w_c, 1e-3)
-    crop = m[rs, cs].copy()
-    crop.reshape(-1)[unsure[ok]] = alpha[ok] > p["coverage"]
-    out = m.copy()
-    out[rs, cs] = crop
-    return out
+    fgd = alpha > p["coverage"]
+    counts = [len(q[0]["unsure"]) for q in parts]
+    for q, o, f in zip(parts, _split(ok, counts), _split(fgd, counts)):
+        k = q[0]
+        out = k["m"].copy()
+        out.reshape(-1)[k["unsure"][o]] = f[o]
+        k["m"] = out
+
+
+def coarse_distances(images: np.ndarray, halves: np.ndarray) -> np.ndarray:
+    """Half-resolution chroma distances ``(C, H/2, W/2)`` of all cameras (as :func:`_coarse`,
+    one colour conversion for all); ``halves`` the stacked :attr:`Background.half`."""
+    C, H, W = images.shape[:3]
+    h = np.empty((C, H // 2, W // 2, 3), np.uint8)
+    for c in range(C):  # (cv2.resize: a strided numpy copy is several times slower)
+        cv2.resize(images[c], (W // 2, H // 2), dst=h[c], interpolation=cv2.INTER_NEAREST)
+    h = to_ycc(h.reshape(C * (H // 2), W // 2, 3))
+    _, dcr, dcb = cv2.split(cv2.absdiff(h, halves.reshape(h.shape)))
+    return cv2.magnitude(dcr.astype(np.float32), dcb.astype(np.float32)).reshape(C, H // 2, W // 2)
 
 
 def silhouettes(images: np.ndarray, static: SilhouetteStatic) -> np.ndarray:
     """Silhouettes ``(C, H, W)`` bool of one frame's images ``(C, H, W, 3)``."""
-    return np.stack([chroma_mask(images[c], static.backgrounds[c], **static.params) for c in range(len(images))])
+    if getattr(static, "halves", None) is None:
+        static.halves = np.stack([b.half for b in static.backgrounds])
+    coarse = coarse_distances(np.ascontiguousarray(images), static.halves)
+    return np.stack(_masks(images, static.backgrounds, coarse, {**DEFAULTS, **static.params}))
 
 
 def check_params(params: dict[str, Any]) -> dict[str, Any]:
@@ -323,7 +449,11 @@ class ChromaSilhouette(FrameStage):
                                         attrs={"long_name": "foreground silhouette", "units": "1"})}
 
     def setup(self, ctx: Context) -> SilhouetteStatic:
-        return SilhouetteStatic([Background.from_rgb(b) for b in ctx.background], dict(self.params))
+        p = self.params
+        bgs = [Background.from_rgb(b) for b in ctx.background]
+        for b in bgs:  # the per-pixel tables of these parameters, computed once
+            b.packed(p["shadow_min"], p["shadow_max"], p["luma_margin"])
+        return SilhouetteStatic(bgs, dict(p), np.stack([b.half for b in bgs]))
 
     def compute(self, static: SilhouetteStatic, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return {"silhouettes/mask": silhouettes(np.asarray(inputs["frames/image"]), static)}
