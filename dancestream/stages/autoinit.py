@@ -23,17 +23,32 @@ UPPER_ARM, FOREARM, HAND = 0.29, 0.25, 0.18
 HIP_DX, HIP_DZ = 0.09, -0.05
 THIGH, SHIN, ANKLE_H = 0.41, 0.41, 0.08
 PELVIS_H = ANKLE_H + SHIN + THIGH - HIP_DZ
+#: A standing person's hip-ankle distance as a share of the leg's length: the knees are a few
+#: degrees bent (4 degrees here), not locked straight.
+STANDING_REACH = 0.997
 
 
 def _slice(pts: np.ndarray, lo: float, hi: float) -> np.ndarray:
     return pts[(pts[:, 2] >= lo) & (pts[:, 2] < hi)]
 
 
+def _clipped(tip_idx: np.ndarray, grid) -> bool:
+    """Whether voxels ``(N, 3)`` of a finger tip touch the side of the grid (index 0, or the
+    last index when ``grid`` is known): the hand then reaches out of the capture volume."""
+    if len(tip_idx) == 0:
+        return False
+    lo = np.any(tip_idx[:, :2] <= 0)
+    hi = grid is not None and bool(np.any(tip_idx[:, :2] >= np.array(grid.shape[:2]) - 1))
+    return bool(lo or hi)
+
+
 def auto_joints(idx: np.ndarray, pts: np.ndarray, regions=None, grid=None) -> np.ndarray:
     """Joints ``(16, 3)`` of a T-pose from its hull voxels ``pts`` ``(N, 3)`` (metres, z up).
 
-    ``regions`` (:class:`dancestream.stages.skin.SkinRegions`) break a tie on front/back when
-    the feet do not show it.
+    ``idx`` ``(N, 3)``: the voxels' grid indices. ``regions``
+    (:class:`dancestream.stages.skin.SkinRegions`) break a tie on front/back when the feet do not
+    show it. ``grid``: when given, a hand reaching past the grid's side is recognised and its
+    wrist placed from the arm's proportions instead of from the (cut) finger tip.
     """
     if len(pts) < 500:
         raise DanceError(f"init='auto': the frame-0 hull has only {len(pts)} voxels")
@@ -44,15 +59,16 @@ def auto_joints(idx: np.ndarray, pts: np.ndarray, regions=None, grid=None) -> np
     top = _slice(pts, z1 - 0.03 * s, z1 + 1.0)
     head_top = np.r_[top[:, :2].mean(axis=0), z1]
     # arm span: the widest slice around shoulder height
-    best, band = None, None
+    best, band, band_sel = None, None, None
     for zc in np.arange(z0 + 0.72 * H, z0 + 0.92 * H, 0.01):
-        sl = _slice(pts, zc - 0.03 * s, zc + 0.03 * s)
+        in_sl = (pts[:, 2] >= zc - 0.03 * s) & (pts[:, 2] < zc + 0.03 * s)
+        sl = pts[in_sl]
         if len(sl) < 20:
             continue
         c = sl[:, :2] - sl[:, :2].mean(axis=0)
         ext = np.linalg.eigvalsh(c.T @ c / len(c))[-1]
         if best is None or ext > best:
-            best, band = ext, sl
+            best, band, band_sel = ext, sl, in_sl
     if band is None:
         raise DanceError("init='auto': no slice at shoulder height")
     c = band[:, :2] - band[:, :2].mean(axis=0)
@@ -88,15 +104,25 @@ def auto_joints(idx: np.ndarray, pts: np.ndarray, regions=None, grid=None) -> np
     # arms: finger tips are the extremes along the span; the wrist a hand length inside
     for side, sgn in (("r", 1.0), ("l", -1.0)):
         sh = neck + sgn * SHOULDER_DX * s * right + SHOULDER_DZ * s * up
-        arm = band[((band - sh) @ (sgn * right)) > 0.15 * s]
+        arm_sel = ((band - sh) @ (sgn * right)) > 0.15 * s
+        arm, arm_idx = band[arm_sel], idx[band_sel][arm_sel]
         if len(arm) < 10:
             raise DanceError(f"init='auto': no {side} arm found at shoulder height (is frame 0 a T-pose?)")
         lateral = (arm - sh) @ (sgn * right)
-        tip_pts = arm[lateral >= np.percentile(lateral, 99.0)]
-        tip = tip_pts.mean(axis=0)
+        tip_sel = lateral >= np.percentile(lateral, 99.0)
+        tip = arm[tip_sel].mean(axis=0)
         d = tip - sh
         d /= np.linalg.norm(d)
-        wrist = tip - HAND * s * d
+        if _clipped(arm_idx[tip_sel], grid):
+            # the hand leaves the capture volume: the arm's direction towards the middle of
+            # what is left of the hand (the cut face is off the arm's axis), its length from
+            # the proportions
+            hand = arm[lateral >= lateral.max() - 0.08 * s]
+            d = np.median(hand, axis=0) - sh
+            d /= np.linalg.norm(d)
+            wrist = sh + (UPPER_ARM + FOREARM) * s * d
+        else:
+            wrist = tip - HAND * s * d
         span = np.linalg.norm(wrist - sh)
         elbow = sh + UPPER_ARM / (UPPER_ARM + FOREARM) * span * d
         J[f"{side}_shoulder"], J[f"{side}_elbow"], J[f"{side}_wrist"] = sh, elbow, wrist
@@ -112,9 +138,10 @@ def auto_joints(idx: np.ndarray, pts: np.ndarray, regions=None, grid=None) -> np
         dvec = ank - hip
         dist = float(np.linalg.norm(dvec))
         l1, l2 = THIGH * s, SHIN * s
+        u = dvec / dist
+        dist = min(dist, STANDING_REACH * (l1 + l2))  # knees are not locked straight
         a = (l1 * l1 - l2 * l2 + dist * dist) / (2 * dist)
         hgt = np.sqrt(max(l1 * l1 - a * a, 0.0))
-        u = dvec / dist
         kf = fwd - (fwd @ u) * u
         knee = hip + a * u + hgt * kf / np.linalg.norm(kf)
         J[f"{side}_hip"], J[f"{side}_knee"], J[f"{side}_ankle"] = hip, knee, ank

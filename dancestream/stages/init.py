@@ -36,14 +36,24 @@ def nominal_sections(lengths: np.ndarray, height: float) -> np.ndarray:
 
 
 def label_frame0(
-    idx: np.ndarray, pts: np.ndarray, joints: np.ndarray, n_iter: int = 4
+    idx: np.ndarray, pts: np.ndarray, joints: np.ndarray, n_iter: int = 0, core: float = 2.0, clamp: tuple[float, float] = (0.9, 1.15)
 ) -> tuple[np.ndarray, np.ndarray]:
     """Label the frame-0 hull voxels from the joints.
+
+    Each voxel goes to the part with the smallest section key (containing section, then bone
+    projection, then distance) for nominal sections scaled to the body height; then each part
+    is made one connected piece. The hull is looser than the body (and garments looser
+    still), so sections re-fitted to the labelled hull voxels are too wide: measured on
+    synthetic takes, ``n_iter`` = 0 (nominal sections) labels the body best (98.0% against
+    97.6% with a clamped re-fit and 96.2% with a free one on kimono takes).
 
     Parameters
     ----------
     idx : (N, 3) int grid indices of the occupied voxels;  pts : (N, 3) their centres.
     joints : (16, 3) frame-0 joints in ``JOINTS`` order.
+    n_iter : int
+        Re-fits of the sections to the labelled voxels within ``core`` nominal radii of each
+        bone, radii kept within ``clamp`` times nominal.
 
     Returns
     -------
@@ -52,7 +62,9 @@ def label_frame0(
     W, o = kin.frames_from_joints(joints)
     L = kin.bone_lengths(joints)
     height = float(joints[:, 2].max() - joints[:, 2].min()) / 0.95
-    sec = nominal_sections(L, height)
+    nominal = nominal_sections(L, height)
+    sec = nominal.copy()
+    s = height / 1.7
     box = lb.Box(idx)
     lab = None
     for it in range(n_iter + 1):
@@ -61,10 +73,13 @@ def label_frame0(
         if it == n_iter:
             break
         new = sec.copy()
-        for i in range(len(PARTS)):
-            sel = lab == i + 1
-            if sel.sum() >= 20:
-                new[i] = shp.fit_section((pts[sel] - o[i]) @ W[i], L[i], *shp.EXTEND[i])
+        for i, p in enumerate(PARTS):
+            q = (pts[lab == i + 1] - o[i]) @ W[i]
+            q = q[np.hypot(q[:, 1], q[:, 2]) <= core * max(NOMINAL_RADIUS[p]) * s + 0.015]
+            if len(q) >= 20:
+                new[i] = shp.fit_section(q, L[i], *shp.EXTEND[i])
+                for c in (4, 5, 6, 10):  # the radii
+                    new[i, c] = np.clip(new[i, c], clamp[0] * nominal[i, c], clamp[1] * nominal[i, c])
         sec = new
     return lab, sec
 
@@ -147,8 +162,6 @@ def feet_observed(pts: np.ndarray, idx: np.ndarray, model, W: np.ndarray, o: np.
     """Centroids ``(11, 3)`` of the two connected blobs of hull voxels below the frame-0 slab
     height (the feet and lower shins, visible below a robe), matched to the predicted foot
     anchors; None when the feet are not two separate blobs near their predictions."""
-    from scipy import ndimage
-
     shins = np.flatnonzero(np.isfinite(model.slab_top))
     if len(shins) != 2:
         return None
