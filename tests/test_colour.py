@@ -196,3 +196,22 @@ def test_depth_slack_is_a_2x2_splatted_zbuffer():
     assert np.array_equal(idx, np.flatnonzero(inside)) and np.array_equal(pix, (row * W + col)[inside])
     np.testing.assert_allclose(slack, d[inside] - z[row[inside], col[inside]])
     assert (slack >= 0).all() and (slack == 0).sum() > 100
+
+
+def test_backdrop_rows_give_the_same_test_as_backdrop_like():
+    # the per-frame path gathers precomputed per-pixel rows; it must decide exactly as backdrop_like
+    from dancestream.stages.colour import _backdrop_like_rows, backdrop_like, backdrop_rows
+
+    rng = np.random.default_rng(4)
+    crcb = rng.uniform(-60, 60, (2, 5000)).astype(np.float32)
+    k = rng.uniform(0.2, 1.3, 5000).astype(np.float32)
+    grey = rng.uniform(30, 220, (5000, 1)).astype(np.float32)
+    # colours near the scaled backdrop chroma (about half of them within the distance) and random ones
+    inv = np.linalg.inv(np.array([[0.299, 0.587, 0.114], [0.5, -0.418688, -0.081312], [-0.168736, -0.331264, 0.5]]))
+    near = (np.column_stack([grey[:, 0], k * crcb[0], k * crcb[1]]) @ inv.T).astype(np.float32)
+    near += rng.normal(0, 8, near.shape).astype(np.float32)
+    rgb = np.concatenate([near, rng.uniform(0, 255, (5000, 3)).astype(np.float32)])
+    bg = np.concatenate([crcb, crcb], axis=1)
+    want = backdrop_like(rgb, bg, 12.0)
+    assert 0.2 < want.mean() < 0.8
+    assert np.array_equal(_backdrop_like_rows(rgb, backdrop_rows(bg), 12.0), want)

@@ -172,3 +172,26 @@ def test_euler_number_counts_components_minus_holes():
         assert euler_number8(m8) == n8 - holes
         filled = clean_mask(m, 0, 1000)  # every hole filled, nothing else changed
         assert (filled >= m).all() and euler_number8(filled.astype(np.uint8)) == n8
+
+
+def test_clean_mask_matches_a_labelling_reference():
+    # specks < min_area (8-connected) removed, holes < hole_area (4-connected, not touching the
+    # edge) filled; with a few components (removed one by one) and with many (one lookup)
+    from scipy import ndimage
+
+    from dancestream.stages.silhouette import clean_mask
+
+    rng = np.random.default_rng(5)
+    for sigma, level in ((0.6, 0.75), (0.6, 0.3), (2.0, 0.5), (1.2, 0.55)):
+        for _ in range(5):
+            m = cv2.GaussianBlur(rng.random((60, 70)).astype(np.float32), (0, 0), sigma) > level * 0.5 + 0.25
+            lab, n = ndimage.label(m, np.ones((3, 3)))
+            want = m & (np.bincount(lab.ravel(), minlength=n + 1) >= 30)[lab]
+            lab, n = ndimage.label(~want)
+            area = np.bincount(lab.ravel(), minlength=n + 1)
+            edge = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+            hole = area < 30
+            hole[0] = False
+            hole[edge] = False
+            want = want | hole[lab]
+            assert np.array_equal(clean_mask(m, 30, 30), want)

@@ -49,6 +49,7 @@ class ColourStatic:
     background_distance: float
     balance: bool
     fill: bool = True
+    backdrop: list | None = None  # per camera :func:`backdrop_rows` (made on first use)
 
 
 def surface(occupancy: np.ndarray) -> np.ndarray:
@@ -66,7 +67,7 @@ def surface(occupancy: np.ndarray) -> np.ndarray:
 def _any_rows(a: np.ndarray) -> np.ndarray:
     """``a.any(axis=1)`` of a 2-d bool array, eight bytes at a time when the rows allow it."""
     if a.shape[1] % 8 == 0 and a.flags.c_contiguous:
-        return (a.view(np.uint64) != 0).any(axis=1)
+        return a.view(np.uint64).any(axis=1)  # (no temporary)
     return a.any(axis=1)
 
 
@@ -122,6 +123,25 @@ def backdrop_like(rgb: np.ndarray, background_crcb: np.ndarray, distance: float,
     return er * er + eb * eb < distance * distance
 
 
+def backdrop_rows(background_crcb: np.ndarray) -> np.ndarray:
+    """Per pixel ``(n, 4)`` float32 rows Cr, Cb, max(Cr^2 + Cb^2, 1), 0 of the backdrop's chroma
+    ``(2, n)`` (what :func:`backdrop_like` reads, gathered in one ``np.take``)."""
+    br, bb = background_crcb[0], background_crcb[1]
+    return np.ascontiguousarray(np.stack([br, bb, np.maximum(br * br + bb * bb, 1.0), np.zeros_like(br)], axis=1))
+
+
+def _backdrop_like_rows(rgb: np.ndarray, rows: np.ndarray, distance: float,
+                        scale: tuple[float, float] = (0.3, 1.15)) -> np.ndarray:
+    """:func:`backdrop_like` with the backdrop given as :func:`backdrop_rows` (same values)."""
+    r, g, b = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    cr = 0.5 * r - 0.418688 * g - 0.081312 * b
+    cb = -0.168736 * r - 0.331264 * g + 0.5 * b
+    br, bb = rows[:, 0], rows[:, 1]
+    k = np.clip((cr * br + cb * bb) / rows[:, 2], *scale)
+    er, eb = cr - k * br, cb - k * bb
+    return er * er + eb * eb < distance * distance
+
+
 def make_static(cameras: list, grid, background: np.ndarray, depth_tolerance: float = 0.03,
                 fallback_tolerance: float = 0.1, border: int = 1, background_distance: float = 12.0,
                 balance: bool = True, fill: bool = True) -> ColourStatic:
@@ -133,11 +153,13 @@ def make_static(cameras: list, grid, background: np.ndarray, depth_tolerance: fl
     R = np.stack([_rotation(c) for c in cameras])
     centre0 = np.asarray(grid.lo, np.float64) + 0.5 * float(grid.voxel)
     offset = R @ centre0 + np.stack([np.asarray(c.T, np.float64).reshape(3) for c in cameras])
-    return ColourStatic(list(cameras), (R * float(grid.voxel)).reshape(3 * C, 3).astype(np.float32),
+    static = ColourStatic(list(cameras), (R * float(grid.voxel)).reshape(3 * C, 3).astype(np.float32),
                         offset.reshape(3 * C, 1).astype(np.float32), np.ascontiguousarray(_crcb(bg).transpose(0, 2, 1)),
                         bg @ _YCRCB[0], gain, float(depth_tolerance),
                         max(float(fallback_tolerance), float(depth_tolerance)), int(border), float(background_distance),
                         bool(balance), bool(fill))
+    static.backdrop = [backdrop_rows(b) for b in static.background_crcb]
+    return static
 
 
 def _frame_gains(images: np.ndarray, masks: np.ndarray, static: "ColourStatic") -> np.ndarray:
@@ -185,18 +207,20 @@ def depth_slack(u: np.ndarray, v: np.ndarray, depth: np.ndarray, height: int,
         ok = (fu >= -1) & (fu < width) & (fv >= -1) & (fv < height)
     if ok.all():  # the usual case (hull voxels project inside every image): no gathers
         idx = np.arange(len(ok))
-        c0, r0, d, uu, vv = fu.astype(np.int32), fv.astype(np.int32), depth, u, v
+        d, uu, vv = depth, u, v
     else:
         idx = np.flatnonzero(ok)
-        c0, r0, d, uu, vv = fu[idx].astype(np.int32), fv[idx].astype(np.int32), depth[idx], u[idx], v[idx]
+        fu, fv, d, uu, vv = fu[idx], fv[idx], depth[idx], u[idx], v[idx]
+    c0, r0 = fu.astype(np.int32), fv.astype(np.int32)
     w2 = width + 2
     zbuf = np.full((height + 2) * w2, np.inf, dtype=np.float32)
     np.minimum.at(zbuf, (r0 + 1) * w2 + (c0 + 1), d)
     # the 2x2 splat: pixel (r, c) takes the nearest voxel whose floor position is (r-1..r, c-1..c)
     zbuf = cv2.erode(zbuf.reshape(height + 2, w2), _SPLAT, anchor=(1, 1), borderType=cv2.BORDER_CONSTANT,
                      borderValue=np.inf).reshape(-1)
-    col = c0 + (uu - c0 >= 0.5)
-    row = r0 + (vv - r0 >= 0.5)
+    # nearest pixel (the fractional part u - floor(u) is exact in the inputs' precision)
+    col = c0 + (uu - fu >= 0.5)
+    row = r0 + (vv - fv >= 0.5)
     inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
     if not inside.all():
         idx, row, col, d = idx[inside], row[inside], col[inside], d[inside]
@@ -239,19 +263,26 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
     surf[sl] = sb
     bshape = sb.shape
     i, j, k = np.unravel_index(np.flatnonzero(sb), bshape)
-    ijk = np.column_stack([i + box[0][0], j + box[1][0], k + box[2][0]])
-    flat = (ijk[:, 0] * Y + ijk[:, 1]) * Z + ijk[:, 2]
-    N, C = len(ijk), len(static.cameras)
+    N, C = len(i), len(static.cameras)
+    ijk = np.empty((3, N), np.float32)  # voxel indices, one row per axis
+    for a, (ix, (start, _)) in enumerate(zip((i, j, k), box)):
+        ijk[a] = ix
+        ijk[a] += start
+    flat = ((i + box[0][0]) * Y + (j + box[1][0])) * Z + (k + box[2][0])
     H, W = images.shape[1:3]
-    # camera coordinates of the voxel centres, all cameras in one product (N, 3) @ (3, 3C)
-    cam_xyz = ijk.astype(np.float32) @ static.cam_matrix.T
-    cam_xyz += static.cam_offset.T
-    cam_xyz = np.ascontiguousarray(cam_xyz.T).reshape(C, 3, N)
+    # camera coordinates of the voxel centres, all cameras in one product (3C, 3) @ (3, N) (rows
+    # per camera and axis: the layout the loop reads)
+    cam_xyz = np.matmul(static.cam_matrix, ijk)
+    cam_xyz += static.cam_offset
+    cam_xyz = cam_xyz.reshape(C, 3, N)
     bkernel = np.ones((2 * static.border + 1,) * 2, np.uint8)
     frame_gains = _frame_gains(images, masks, static) if static.balance else np.ones(C, np.float32)
     # candidates as (voxel, camera) pairs; per-camera tables are (C, N) so reductions over the
     # cameras run along contiguous rows
     pair_vox, pair_col = [], []
+    if static.background_distance > 0 and getattr(static, "backdrop", None) is None:
+        static.backdrop = [backdrop_rows(b) for b in static.background_crcb]
+    backdrop = static.backdrop
     slack = np.full((C, N), np.inf, dtype=np.float32)
     for c, cam in enumerate(static.cameras):
         xc, yc, zc = cam_xyz[c]
@@ -260,11 +291,12 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
         m8 = masks[c].view(np.uint8) if masks.dtype == bool else masks[c].astype(np.uint8)
         if static.border > 0:
             m8 = cv2.erode(m8, bkernel, borderType=cv2.BORDER_CONSTANT, borderValue=0)
-        ok = np.flatnonzero((m8.reshape(-1)[p] > 0) & (sl_ <= static.fallback_tolerance))
-        seen, p, sl_ = seen[ok], p[ok], sl_[ok]
+        ok = np.flatnonzero((np.take(m8.reshape(-1), p) > 0) & (sl_ <= static.fallback_tolerance))
+        seen, p, sl_ = np.take(seen, ok), np.take(p, ok), np.take(sl_, ok)
         col = np.take(images[c].reshape(-1, 3), p, axis=0).astype(np.float32)  # (take: faster than [p] for rows)
         if static.background_distance > 0:
-            fg = np.flatnonzero(~backdrop_like(col, static.background_crcb[c][:, p], static.background_distance))
+            rows = np.take(backdrop[c], p, axis=0)
+            fg = np.flatnonzero(~_backdrop_like_rows(col, rows, static.background_distance))
             seen, col, sl_ = seen[fg], np.take(col, fg, axis=0), sl_[fg]
         pair_vox.append(seen)
         pair_col.append(col * (static.gain[c] / frame_gains[c]))
@@ -300,8 +332,9 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
     lone = ~coloured
     if static.fill and lone.any() and coloured.any():
         # surface voxels no camera sees usably take the colour of the nearest coloured one
-        tree = cKDTree(ijk[coloured].astype(np.float32), balanced_tree=False, compact_nodes=False)
-        d, near = tree.query(ijk[lone].astype(np.float32), k=1, eps=1.0, distance_upper_bound=8.0)
+        pts = ijk.T.astype(np.float64)  # (what cKDTree works in)
+        tree = cKDTree(pts[coloured], balanced_tree=False, compact_nodes=False)
+        d, near = tree.query(pts[lone], k=1, eps=1.0, distance_upper_bound=8.0)
         got = np.isfinite(d)
         src = np.take(np.flatnonzero(coloured), near[got])
         out.view("V3").reshape(-1)[np.flatnonzero(lone)[got]] = out.view("V3").reshape(-1)[src]

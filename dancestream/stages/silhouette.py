@@ -156,9 +156,7 @@ def clean_mask(mask: np.ndarray, min_area: int, hole_area: int) -> np.ndarray:
         small = stats[:, cv2.CC_STAT_AREA] < min_area
         small[0] = False
         if small.any():
-            keep = ~small
-            keep[0] = False
-            m8 = keep[lab].view(np.uint8)
+            m8 = _drop_labels(m8, lab, stats, np.flatnonzero(small), 0)
         n_fg = n - 1 - int(small.sum())
     if hole_area > 0 and (n_fg is None or n_fg != euler_number8(m8)):
         n, lab, stats, _ = cv2.connectedComponentsWithStats(1 - m8, connectivity=4, ltype=cv2.CV_32S)
@@ -167,8 +165,23 @@ def clean_mask(mask: np.ndarray, min_area: int, hole_area: int) -> np.ndarray:
         fill = (stats[:, cv2.CC_STAT_AREA] < hole_area) & (x > 0) & (y > 0) & (x + w < W) & (y + h < H)
         fill[0] = False
         if fill.any():
-            m8 = m8 | fill[lab].view(np.uint8)
+            m8 = _drop_labels(m8, lab, stats, np.flatnonzero(fill), 1)
     return m8.astype(bool)
+
+
+def _drop_labels(m8: np.ndarray, lab: np.ndarray, stats: np.ndarray, ids: np.ndarray, value: int) -> np.ndarray:
+    """``m8`` with the pixels of the components ``ids`` of ``lab`` set to ``value`` (a copy; a
+    few small components: each within its bounding box, else one lookup over the labels)."""
+    if len(ids) > 16:
+        sel = np.zeros(len(stats), bool)
+        sel[ids] = True
+        return np.where(sel[lab], np.uint8(value), m8)
+    m8 = m8.copy()
+    for i in ids:
+        x, y, w, h = (int(v) for v in stats[i, :4])
+        sub = m8[y: y + h, x: x + w]
+        sub[lab[y: y + h, x: x + w] == i] = value
+    return m8
 
 
 def _square(r: int) -> np.ndarray:
@@ -227,6 +240,15 @@ def chroma_mask(image: np.ndarray, background: Background, coarse: np.ndarray | 
     return _masks([image], [background], [coarse], {**DEFAULTS, **params})[0]
 
 
+def _nonzero_rc(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns (int64, raster order) of the nonzero pixels of a 2-d uint8 array."""
+    pts = cv2.findNonZero(a)
+    if pts is None:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    pts = pts.reshape(-1, 2).astype(np.int64)
+    return pts[:, 1], pts[:, 0]
+
+
 def _split(a: np.ndarray, counts: list[int]) -> list[np.ndarray]:
     return np.split(a, np.cumsum(counts)[:-1]) if len(counts) > 1 else [a]
 
@@ -259,8 +281,8 @@ def _masks(images, backgrounds: list[Background], coarse: list, p: dict) -> list
         Y8 = cv2.extractChannel(ycc, 0)
         luma = cv2.bitwise_or(cv2.compare(Y8, np.ascontiguousarray(t_bright[rs, cs]), cv2.CMP_GT),
                               cv2.compare(Y8, np.ascontiguousarray(t_dark[rs, cs]), cv2.CMP_LT))
-        cand = np.flatnonzero(np.greater(differs, luma))  # (0/255 masks: differs and not luma)
-        rr, cc = np.divmod(cand, cs.stop - cs.start)
+        rr, cc = _nonzero_rc(cv2.subtract(differs, luma))  # (0/255 masks: differs and not luma)
+        cand = rr * (cs.stop - cs.start) + cc
         g = (rr + rs.start) * W + (cc + cs.start)  # flat index in the full image
         cams.append(dict(c=c, rs=rs, cs=cs, ycc=ycc, Y8=Y8, m8=cv2.bitwise_or(differs, luma), cand=cand,
                          px=np.take(ycc.reshape(-1, 3), cand, axis=0),
@@ -297,6 +319,7 @@ def _masks(images, backgrounds: list[Background], coarse: list, p: dict) -> list
 
 _SQUARES = (np.arange(256, dtype=np.float32) ** 2).reshape(1, 256)
 _CHROMA_SUM = np.array([[0.0, 1.0, 1.0]], np.float32)
+_SQUARES16 = (np.arange(256) ** 2).astype(np.uint16).reshape(1, 256)
 
 
 def _refine_all(cams: list[dict], backgrounds: list[Background], p: dict) -> None:
@@ -309,7 +332,10 @@ def _refine_all(cams: list[dict], backgrounds: list[Background], p: dict) -> Non
     k_ = (w, w)
 
     def box(a, idx, sq=False):  # window sums (exact integers) at the pixels idx
-        if sq:  # up to w^2 * 255^2
+        if sq and w <= 15:  # up to w^2 * 255^2 < 2^24: squares as 16 bits summed in 32-bit integers
+            # (exact, as the float32 sums of sqrBoxFilter at these sizes, and faster)
+            s = cv2.boxFilter(cv2.LUT(a, _SQUARES16), cv2.CV_32S, k_, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        elif sq:
             s = cv2.sqrBoxFilter(a, cv2.CV_32F, k_, normalize=False, borderType=cv2.BORDER_CONSTANT)
         else:  # up to w^2 * 255: 16 bits (faster) while w <= 15
             s = cv2.boxFilter(a, cv2.CV_16U if w <= 15 else cv2.CV_32F, k_, normalize=False,
@@ -332,8 +358,8 @@ def _refine_all(cams: list[dict], backgrounds: list[Background], p: dict) -> Non
         hh, ww = m8.shape
         r_, c_ = slice(max(y - h, 0), min(y + bh + h, hh)), slice(max(x - h, 0), min(x + bw + h, ww))
         cw = c_.stop - c_.start
-        unsure = np.flatnonzero(unsure8[r_, c_].view(bool))
-        ur, uc = np.divmod(unsure, cw)
+        ur, uc = _nonzero_rc(unsure8[r_, c_])
+        unsure = ur * cw + uc
         k["unsure"] = (ur + r_.start) * ww + (uc + c_.start)  # in the region
         bg = backgrounds[k["c"]]
         rs, cs = k["rs"], k["cs"]
@@ -351,7 +377,7 @@ def _refine_all(cams: list[dict], backgrounds: list[Background], p: dict) -> Non
     if not parts:
         return
     S1, S2, N, px, bgp = (np.concatenate([q[i] for q in parts]) for i in range(1, 6))
-    S1, N = S1.astype(np.float32), N.astype(np.float32)
+    S1, S2, N = S1.astype(np.float32), S2.astype(np.float32), N.astype(np.float32)  # (exact integers)
     nf = N[:, 0]
     ok = nf > 0.5
     nfi = 1.0 / np.maximum(nf, 1e-3)
