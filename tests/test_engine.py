@@ -1,11 +1,9 @@
 """Engine: outputs and done flags, no recompute on rerun, fingerprints, resume of a fold, lock."""
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -148,3 +146,42 @@ def test_plain_open_datatree_sees_every_group_without_warnings(store):
         tree = xr.open_datatree(store, engine="zarr")
     assert {"frames", "tmask", "tcount", "tmodel"} <= set(tree.children)
     assert tree["tcount"].ds["done"].values.all()
+
+
+@pytest.mark.parametrize("scheduler", ["threads", "sync"])
+def test_frames_stream_ahead_of_the_fold_in_a_bounded_window(store, scheduler):
+    from dancestream.engine.runner import run_plan
+
+    events = []
+    plan = make_plan(store, graph(block=1))
+    run_plan(plan, scheduler, workers=2, progress=events.append, window=2)
+    done = {"test.bright": 0, "test.count": 0}
+    order = []
+    for e in events:
+        if e["event"] == "advance":
+            done[e["stage"]] = e["done"]
+            order.append(e["stage"])
+            # frame blocks start only within 2 blocks of the fold's next one
+            assert done["test.bright"] - done["test.count"] <= 2, events
+    assert done == {"test.bright": 7, "test.count": 7}
+    # the fold did not wait for the whole take: it advanced before the last frame block
+    assert order.index("test.count") < len(order) - 1 - order[::-1].index("test.bright")
+    tree = xr.open_datatree(store, engine="zarr", consolidated=False)
+    mask = tree["tmask"].ds["mask"].values
+    np.testing.assert_array_equal(tree["tcount"].ds["total"].values, np.cumsum(mask.sum(axis=(1, 2, 3))))
+
+
+def test_templates_do_not_grow_a_task_per_frame(store):
+    """The lazy template is one Dask chunk per variable, whatever the take's length (its zarr
+    chunks stay one frame): a task per chunk made the peak memory grow with the take."""
+    from dancestream.engine.stage import Var
+
+    ctx = st.context(store)
+    var = {"occ": Var(("x", "y", "z"), "bool")}
+    sizes = []
+    for n in (7, 700):
+        ctx.n_frames = n
+        ds, enc = st.template(ctx, var)
+        assert enc["occ"]["chunks"][0] == 1 and enc["done"]["chunks"] == (1,)
+        sizes.append(sum(len(ds[v].data.__dask_graph__()) for v in ("occ", "done")))
+    assert sizes[0] == sizes[1] <= 4, sizes

@@ -1,4 +1,4 @@
-"""Build and run the Dask graph of a graph file over a store.
+"""Plan a graph file over a store and stream its frames through the stages.
 
 Plan (pure bookkeeping, then templates):
   * each stage's fingerprint = plugin, version, parameters, voxel grid and its inputs'
@@ -6,17 +6,21 @@ Plan (pure bookkeeping, then templates):
   * a group made with another fingerprint is refused unless its stage is recomputed;
   * per stage, the frames whose ``done`` flag is not set are to do.
 
-Graph (one flat task dict, linear in the number of frames):
-  * ``("setup", stage)``: the stage's one-time precomputation, shared by its tasks;
-  * ``("frames", b)``: all frame stages over block ``b`` of frames, in graph order, each
-    frame's outputs written and flagged done before the next; blocks run in parallel;
-  * ``("fold:<stage>", b)``: the fold over block ``b``, after block ``b - 1`` of the same fold
-    and after ``("frames", b)``: a sequential chain of blocks, each carrying nothing but what it
-    wrote (the next block reads frame ``t - 1`` back from the store).
+Tasks (a list linear in the number of frames, run by :func:`run_plan`):
+  * each stage's one-time setup, shared by its tasks (on a cluster: once per worker);
+  * ``frames-b``: all frame stages over block ``b`` of frames, in graph order, each frame's
+    outputs written and flagged done before the next; blocks run in parallel;
+  * ``fold:<stage>-b``: the fold over block ``b``, after block ``b - 1`` of the same fold and
+    after ``frames-b``: a sequential chain of blocks, each carrying nothing but what it wrote
+    (the next block reads frame ``t - 1`` back from the store).
+
+Streaming: tasks are submitted window by window (local threads and a distributed Client
+alike), so nothing proportional to the take's length is in flight at once.
 """
 from __future__ import annotations
 
 import json
+import threading
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -219,7 +223,7 @@ def frame_block(store: str, stages: list[Stage], statics: list[Any], frames: lis
     return {"secs": dict(secs), "count": dict(count), "frames": list(frames)}
 
 
-def fold_block(store: str, stage: FoldStage, static: Any, frames: list[int], ctx: Context, *deps: Any) -> dict:
+def fold_block(store: str, stage: FoldStage, static: Any, frames: list[int], ctx: Context) -> dict:
     """Run a fold stage over consecutive ``frames`` (after the previous block finished)."""
     root = st.ArrayCache(st.open_group(store, mode="r+"))
     outs = list(stage.outputs(ctx))
@@ -262,60 +266,92 @@ def fold_block(store: str, stage: FoldStage, static: Any, frames: list[int], ctx
     return {"secs": {stage.name: secs}, "count": {stage.name: n}, "frames": list(frames)}
 
 
-def build_graph(plan: Plan) -> tuple[dict, list, dict]:
-    """The flat Dask task dict, its output keys, and ``key -> (stage names)`` for progress."""
+@dataclass
+class BlockTask:
+    """One task: the frame stages or one fold over a block of frames.
+
+    ``deps`` are the keys of the tasks that must have finished first (a fold block waits for
+    its frames and for the previous block of the same fold, and of the fold before it).
+    """
+
+    key: str
+    block: int
+    fn: Callable[..., dict]
+    args: tuple
+    setups: tuple[str, ...]  # stage names whose setup result is passed after ``args``
+    deps: tuple[str, ...] = ()
+
+    @property
+    def is_fold(self) -> bool:
+        return self.key.startswith("fold:")
+
+
+def build_tasks(plan: Plan) -> list[BlockTask]:
+    """The block tasks of a plan, frame blocks first, each fold's blocks in order.
+
+    The list is linear in the number of frames, but nothing holds more than a window of it in
+    flight (see :func:`run_plan`).
+    """
     B, n, ctx = plan.block, plan.ctx.n_frames, plan.ctx
-    dsk: dict = {}
     frame_plans = [p for p in plan.stages if isinstance(p.stage, FrameStage)]
     fold_plans = [p for p in plan.stages if isinstance(p.stage, FoldStage)]
-    for p in plan.stages:
-        if len(p.todo):
-            dsk[("setup", p.name)] = (_setup, p.stage, ctx)
-    owners: dict = {}
-    frame_keys: dict[int, tuple] = {}
+    tasks: list[BlockTask] = []
+    frame_keys: dict[int, str] = {}
     todo = {p.name: set(int(f) for f in p.todo) for p in frame_plans}
     for b0 in range(0, n, B):
         frames = list(range(b0, min(n, b0 + B)))
         active = [p for p in frame_plans if todo[p.name].intersection(frames)]
         if not active:
             continue
-        key = ("frames", b0 // B)
+        key = f"frames-{b0 // B}"
         sub = {p.name: todo[p.name].intersection(frames) for p in active}
-        dsk[key] = (frame_block, plan.store, [p.stage for p in active], [("setup", p.name) for p in active], frames, sub, ctx)
+        # the frame stages' setups are passed as one list (frame_block's ``statics``)
+        tasks.append(BlockTask(key, b0 // B, _frame_task, (plan.store, [p.stage for p in active], frames, sub, ctx), tuple(p.name for p in active)))
         frame_keys[b0 // B] = key
-        owners[key] = [p.name for p in active]
-    previous_fold_keys: dict[int, tuple] = {}
+    previous_fold: dict[int, str] = {}
     for p in fold_plans:
         if not len(p.todo):
             continue
-        prev_key = None
-        first = int(p.todo[0])
-        this_fold: dict[int, tuple] = {}
+        first, prev_key, this_fold = int(p.todo[0]), None, {}
         for b0 in range((first // B) * B, n, B):
             frames = [f for f in range(b0, min(n, b0 + B)) if f >= first]
-            key = (f"fold:{p.name}", b0 // B)
-            deps = [d for d in (prev_key, frame_keys.get(b0 // B), previous_fold_keys.get(b0 // B)) if d is not None]
-            dsk[key] = (fold_block, plan.store, p.stage, ("setup", p.name), frames, ctx, *deps)
-            owners[key] = [p.name]
-            this_fold[b0 // B] = key
-            prev_key = key
-        previous_fold_keys = this_fold
-    keys = [k for k in dsk if k[0] != "setup"]
-    return dsk, keys, owners
+            key = f"fold:{p.name}-{b0 // B}"
+            deps = tuple(d for d in (prev_key, frame_keys.get(b0 // B), previous_fold.get(b0 // B)) if d is not None)
+            tasks.append(BlockTask(key, b0 // B, _fold_task, (plan.store, p.stage, frames, ctx), (p.name,), deps))
+            this_fold[b0 // B] = prev_key = key
+        previous_fold = this_fold
+    return tasks
 
 
-def run_plan(plan: Plan, scheduler: Any = None, workers: int | None = None, progress: Progress | None = None) -> RunReport:
-    """Execute a plan on the local threaded scheduler, or on a ``distributed.Client``.
+def _frame_task(store: str, stages: list[Stage], frames: list[int], todo: dict[str, set[int]], ctx: Context, *statics: Any) -> dict:
+    return frame_block(store, stages, [_resolve(s) for s in statics], frames, todo, ctx)
+
+
+def _fold_task(store: str, stage: FoldStage, frames: list[int], ctx: Context, static: Any) -> dict:
+    return fold_block(store, stage, _resolve(static), frames, ctx)
+
+
+def run_plan(plan: Plan, scheduler: Any = None, workers: int | None = None, progress: Progress | None = None, window: int | None = None) -> RunReport:
+    """Execute a plan on local threads, in this thread (``"sync"``) or on a ``distributed.Client``.
+
+    Frames stream through in a bounded window: at most one task per worker thread is in flight,
+    a ready fold block always goes first, and a frame block is started only when it is fewer
+    than ``window`` blocks ahead of the slowest fold's next block (without a fold, only the
+    in-flight bound applies). Memory therefore does not grow with the take's length, per-frame
+    stages run ahead of the fold, and the fold never waits for frames it does not need yet.
 
     Parameters
     ----------
     scheduler : None, "threads", "sync" or a distributed.Client
     workers : int, optional
-        Threads for the local scheduler (default: CPU count).
+        Threads for the local scheduler (default: the CPUs this process may use).
     progress : callable, optional
         Receives events ``{"event": "start"|"advance"|"end", "stage", "done", "total"}``.
+    window : int, optional
+        How many blocks the per-frame stages may run ahead of the fold (default: twice the
+        worker threads, at least 2).
     """
-    dsk, keys, owners = build_graph(plan)
+    tasks = build_tasks(plan)
     n = plan.ctx.n_frames
     done_count = {p.name: n - len(p.todo) for p in plan.stages}
     report = RunReport(plan, 0.0)
@@ -331,11 +367,18 @@ def run_plan(plan: Plan, scheduler: Any = None, workers: int | None = None, prog
             report.stage_seconds[name] = report.stage_seconds.get(name, 0.0) + result["secs"].get(name, 0.0)
             emit({"event": "advance", "stage": name, "done": done_count[name], "total": n})
 
-    if keys:
+    if tasks:
         if scheduler is None or isinstance(scheduler, str):
-            _run_local(dsk, keys, scheduler or "threads", workers, finished)
+            if scheduler not in (None, "threads", "sync"):
+                raise GraphError(f"unknown scheduler {scheduler!r}; use 'threads', 'sync' or a distributed Client")
+            pool: _Pool = _SyncPool() if scheduler == "sync" else _ThreadPool(workers or _cpus())
         else:
-            _run_distributed(dsk, keys, scheduler, finished)
+            pool = _ClientPool(scheduler)
+        try:
+            statics = {p.name: pool.setup(p.stage, plan.ctx) for p in plan.stages if len(p.todo)}
+            _stream(tasks, statics, pool, window or max(2, 2 * pool.slots), finished)
+        finally:
+            pool.close()
     report.seconds = time.perf_counter() - t0
     report.setup_seconds = {p.name: _SETUP_SECONDS.pop(p.name) for p in plan.stages if p.name in _SETUP_SECONDS}
     for p in plan.stages:
@@ -343,27 +386,188 @@ def run_plan(plan: Plan, scheduler: Any = None, workers: int | None = None, prog
     return report
 
 
-def _run_local(dsk: dict, keys: list, scheduler: str, workers: int | None, finished: Callable[[dict], None]) -> None:
-    import dask
-    from dask.callbacks import Callback
+def _stream(tasks: list[BlockTask], statics: dict[str, Any], pool: "_Pool", window: int, finished: Callable[[dict], None]) -> None:
+    """Run ``tasks`` with at most ``pool.slots`` in flight, folds first, frames within ``window``."""
+    frames = [t for t in tasks if not t.is_fold]  # in block order
+    folds = [t for t in tasks if t.is_fold]
+    fold_blocks: dict[str, list[int]] = defaultdict(list)  # fold stage -> its blocks not yet finished
+    for t in folds:
+        fold_blocks[t.setups[0]].append(t.block)
+    complete: set[str] = set()
+    running: dict[Any, BlockTask] = {}
+    next_frame = 0
 
-    class _Done(Callback):
-        def _posttask(self, key, result, dsk, state, worker_id):  # noqa: D401
-            if isinstance(key, tuple) and key[0] != "setup":
-                finished(result)
+    def front() -> float:
+        """The slowest fold's next block (infinite when no fold is left)."""
+        return min((b[0] for b in fold_blocks.values() if b), default=float("inf"))
 
-    get = dask.get if scheduler == "sync" else dask.threaded.get
-    kwargs = {} if scheduler == "sync" else {"num_workers": workers}
-    with _Done():
-        get(dsk, keys, **kwargs)
+    def start(t: BlockTask) -> None:
+        running[pool.submit(t.key, t.fn, *t.args, *(statics[s] for s in t.setups))] = t
+
+    while frames[next_frame:] or folds or running:
+        while len(running) < pool.slots:
+            ready = next((t for t in folds if all(d in complete for d in t.deps)), None)
+            if ready is not None:
+                folds.remove(ready)
+                start(ready)
+            elif next_frame < len(frames) and frames[next_frame].block < front() + window:
+                start(frames[next_frame])
+                next_frame += 1
+            else:
+                break
+        if not running:
+            raise StageFailed(f"internal: no task can start ({len(folds)} fold blocks wait for {sorted({d for t in folds for d in t.deps} - complete)[:3]})")
+        for fut in pool.wait_any(list(running)):
+            t = running.pop(fut)
+            try:
+                result = pool.result(fut)
+            except BaseException:
+                pool.cancel(list(running))
+                raise
+            complete.add(t.key)
+            if t.is_fold:
+                fold_blocks[t.setups[0]].remove(t.block)
+            finished(result)
 
 
-def _run_distributed(dsk: dict, keys: list, client: Any, finished: Callable[[dict], None]) -> None:
-    from distributed import as_completed
+def _cpus() -> int:
+    import os
 
-    futures = client.get(dsk, keys, sync=False)
-    for fut in as_completed(futures):
-        finished(fut.result())
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+class _Pool:
+    """Where block tasks run: ``submit`` returns a future, ``wait_any`` the finished ones."""
+
+    slots: int = 1
+
+    def setup(self, stage: Stage, ctx: Context) -> Any:
+        return _setup(stage, ctx)
+
+    def submit(self, key: str, fn: Callable, *args: Any) -> Any:
+        raise NotImplementedError
+
+    def wait_any(self, futures: list) -> list:
+        raise NotImplementedError
+
+    def result(self, fut: Any) -> Any:
+        return fut.result()
+
+    def cancel(self, futures: list) -> None:
+        for f in futures:
+            f.cancel()
+
+    def close(self) -> None:
+        pass
+
+
+class _SyncPool(_Pool):
+    """Everything in the calling thread, in order (for debugging and profiling)."""
+
+    def submit(self, key: str, fn: Callable, *args: Any) -> Any:
+        from concurrent.futures import Future
+
+        fut: Future = Future()
+        try:
+            fut.set_result(fn(*args))
+        except BaseException as e:  # noqa: BLE001 - re-raised by result()
+            fut.set_exception(e)
+        return fut
+
+    def wait_any(self, futures: list) -> list:
+        return futures
+
+
+class _ThreadPool(_Pool):
+    """Local threads; the stage setups run in parallel too."""
+
+    def __init__(self, workers: int) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.slots = max(1, int(workers))
+        self.executor = ThreadPoolExecutor(self.slots, thread_name_prefix="dancestream")
+
+    def setup(self, stage: Stage, ctx: Context) -> Any:
+        return self.executor.submit(_setup, stage, ctx)  # resolved before the first block
+
+    def submit(self, key: str, fn: Callable, *args: Any) -> Any:
+        from concurrent.futures import Future
+
+        args = tuple(a.result() if isinstance(a, Future) else a for a in args)
+        return self.executor.submit(fn, *args)
+
+    def wait_any(self, futures: list) -> list:
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        return list(wait(futures, return_when=FIRST_COMPLETED).done)
+
+    def close(self) -> None:
+        self.executor.shutdown(wait=True, cancel_futures=True)
+
+
+@dataclass(frozen=True)
+class _WorkerSetup:
+    """A stage's setup computed where the task runs, once per worker process and run."""
+
+    token: str
+    stage: Stage
+    ctx: Context
+
+
+_WORKER_STATICS: dict[str, Any] = {}
+_WORKER_LOCK = threading.Lock()
+
+
+def _resolve(static: Any) -> Any:
+    if not isinstance(static, _WorkerSetup):
+        return static
+    with _WORKER_LOCK:  # the worker's other threads wait for the one setup
+        if static.token not in _WORKER_STATICS:
+            _WORKER_STATICS[static.token] = _setup(static.stage, static.ctx)
+        return _WORKER_STATICS[static.token]
+
+
+def _forget(prefix: str) -> None:
+    with _WORKER_LOCK:
+        for k in [k for k in _WORKER_STATICS if k.startswith(prefix)]:
+            del _WORKER_STATICS[k]
+
+
+class _ClientPool(_Pool):
+    """A ``distributed.Client``; each worker computes the setups it needs itself.
+
+    Blocks carry no dependency, so the scheduler spreads them over all workers (a setup held
+    as a future would pin every block to the worker holding it), workers that join or restart
+    mid-run take blocks too, and the setups are dropped from the workers when the run ends.
+    """
+
+    def __init__(self, client: Any) -> None:
+        import uuid
+
+        self.client = client
+        self.token = uuid.uuid4().hex[:8]
+        self.slots = max(1, sum(client.nthreads().values()))
+
+    def setup(self, stage: Stage, ctx: Context) -> Any:
+        return _WorkerSetup(f"{self.token}:{stage.name}", stage, ctx)
+
+    def submit(self, key: str, fn: Callable, *args: Any) -> Any:
+        # a fold block is never queued behind frames: it goes first wherever it lands
+        return self.client.submit(fn, *args, key=f"{key}-{self.token}", pure=False, priority=1 if key.startswith("fold:") else 0)
+
+    def wait_any(self, futures: list) -> list:
+        from distributed import wait
+
+        return list(wait(futures, return_when="FIRST_COMPLETED").done)
+
+    def close(self) -> None:
+        try:
+            self.client.run(_forget, f"{self.token}:")
+        except Exception:  # noqa: BLE001 - a lost worker has nothing left to forget
+            pass
 
 
 def run_graph(store: Any, graph: Graph, recompute: Iterable[str] = (), scheduler: Any = None, workers: int | None = None, progress: Progress | None = None, command: str = "") -> RunReport:

@@ -113,6 +113,16 @@ def _chunks(var: Var, shape: tuple[int, ...]) -> tuple[int, ...]:
 UNITS = {"x": "m", "y": "m", "z": "m", "time": "s"}
 
 
+def _lazy_zeros(shape: tuple[int, ...], dtype: Any) -> da.Array:
+    """Never-computed placeholder data in one Dask chunk.
+
+    The zarr chunks come from the encoding; one Dask chunk keeps the graph ``to_zarr`` builds
+    (and then drops) at one task per variable. Per-frame Dask chunks made it one task per zarr
+    chunk: tens of thousands for a long take, and a peak memory that grew with its length.
+    """
+    return da.zeros(shape, dtype=dtype, chunks=shape or -1)
+
+
 def template(ctx: Context, variables: Mapping[str, Var], per_frame: bool = True) -> tuple[xr.Dataset, dict]:
     """A lazy Dataset over the whole take for one group's variables, and its zarr encoding."""
     data, encoding, dims_used = {}, {}, set()
@@ -123,11 +133,11 @@ def template(ctx: Context, variables: Mapping[str, Var], per_frame: bool = True)
         dims = (("frame",) if per_frame else ()) + tuple(var.dims)
         if per_frame:
             shape, chunks = (n,) + shape, (1,) + chunks
-        data[name] = xr.Variable(dims, da.zeros(shape, dtype=var.dtype, chunks=chunks), attrs=dict(var.attrs))
+        data[name] = xr.Variable(dims, _lazy_zeros(shape, var.dtype), attrs=dict(var.attrs))
         encoding[name] = {"chunks": chunks, "compressors": COMPRESSORS}
         dims_used.update(dims)
     if per_frame:
-        data["done"] = xr.Variable(("frame",), da.zeros((n,), dtype=bool, chunks=1), attrs={"long_name": "frame complete for this group"})
+        data["done"] = xr.Variable(("frame",), _lazy_zeros((n,), bool), attrs={"long_name": "frame complete for this group"})
         encoding["done"] = {"chunks": (1,)}
     coords: dict[str, Any] = _coords(ctx, dims_used)
     if per_frame:

@@ -24,6 +24,10 @@ from dancestream.model.skeleton import JOINTS
 from dancestream.take.layout import Take, open_take, read_background
 
 
+#: Frames per image write (a few frames of all cameras at a time: bounded memory).
+INGEST_BLOCK = 4
+
+
 def ingest(take_dir: Path, store: Path, fps: float | None = None, progress: Callable[[int, int], None] | None = None) -> str:
     """Validate ``take_dir`` and write it as the ``frames`` group of ``store``.
 
@@ -99,11 +103,16 @@ def _write(take: Take, path: Path, fp: str, progress: Callable[[int, int], None]
     # numpy-backed variables (background, calibration, coordinates) are written by to_zarr
     # eagerly; only the dask-backed image template is left to fill frame by frame.
     st.consolidate(path)
+    # A block of frames per write (one chunk per frame, written concurrently by zarr): a write
+    # call costs a few ms whatever its size.
     g = st.ArrayCache(st.open_group(path, mode="r+"))
     readers = [take.frames(n) for n in take.names]
     image = g["frames/image"]
-    for f in range(take.n_frames):
-        image[f] = np.stack([next(r) for r in readers])
-        st.mark_done(g, "frames", f)
+    n = take.n_frames
+    for f0 in range(0, n, INGEST_BLOCK):
+        f1 = min(n, f0 + INGEST_BLOCK)
+        image[f0:f1] = np.stack([np.stack([next(r) for r in readers]) for _ in range(f0, f1)])
+        g["frames/done"][f0:f1] = True
         if progress:
-            progress(f + 1, take.n_frames)
+            for f in range(f0, f1):
+                progress(f + 1, n)
