@@ -123,3 +123,24 @@ def test_lost_limb_is_reseeded(phantom_take):
     assert out["pose/reseeded"][i] == 1
     err = np.linalg.norm(out["pose/joint_position"] - mot[3], axis=1)
     assert err.max() < 0.06
+
+
+def test_lost_body_is_reseeded_from_the_hull(phantom_take):
+    from dancestream.model import kinematics as kin
+
+    g, mot, frames, _ = phantom_take
+    ctx = _context(g, mot[0], N_FRAMES)
+    st = EllipsoidTracker()
+    static, model, outs = drive(st, ctx, frames[:3])
+    prev = dict(outs[-1])
+    a = prev["pose/joint_angle"].copy()  # the whole body turned 90 degrees and slid 25 cm away
+    a[0] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(np.array([0.0, 0.0, np.pi / 2])) @ kin.rotvec_to_matrix(a[0]))
+    jp = prev["pose/joint_position"].copy()
+    jp[0] += [0.25, 0.0, 0.0]
+    prev["pose/joint_angle"], prev["pose/joint_position"] = a, jp
+    out = st.step(static, model, prev, frames[3])
+    assert np.all(out["pose/reseeded"] == 1)
+    assert np.all(out["pose/angle_velocity"] == 0) and np.all(out["pose/root_velocity"] == 0)
+    assert np.linalg.norm(out["pose/joint_position"] - mot[3], axis=1).max() < 0.06
+    nxt = st.step(static, model, out, frames[4])  # and it keeps the body
+    assert np.linalg.norm(nxt["pose/joint_position"] - mot[4], axis=1).max() < 0.06

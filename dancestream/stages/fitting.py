@@ -11,8 +11,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Callable
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from dancestream.model import kinematics as kin
 from dancestream.model import shape as shp
@@ -22,6 +24,7 @@ P = 11
 _TORSO = (1, 6)  # Body (neck joint), Waist (spine joint)
 _HINGE = (3, 5, 8, 10)  # ForeArms (elbows) and Shins (knees) bend about the parent's local y
 _OFF_HINGE = np.diag([1.0, 0.0, 1.0])
+_KNEES = (8, 10)  # Shins: flexion is a positive rotation about the thigh's local y
 
 
 # --------------------------------------------------------------------------------------- published
@@ -96,11 +99,147 @@ class FitParams:
     anchor_weight: float = 0.05  # share of the data weight per anchor
     max_step: float = 0.35  # radians per iteration and joint
     rest_torso: float = 0.05  # spring of the neck and spine joints toward the frame-0 pose
+    rest_waist: float | None = None  # the spine joint's spring when it differs from rest_torso
     rest_limb: float = 0.0005  # the same for the limbs (only lifts degeneracies)
     hinge: float = 0.05  # knees and elbows: penalise rotation off the parent's local y axis
     foot_sigma: float = 0.04  # metres: the feet seen below loose clothes (foot anchors)
     foot_weight: float = 0.03
+    line_weight: float = 0.03  # the lower legs seen as two blobs: a point on each shin's bone
+    inside_weight: float = 0.0  # share of the data weight per centre-line sample outside the hull (tracking; 0.02 helps kimono takes for ~90 frames, hurts the wrists of plain ones)
+    reseed_inside_weight: float = 0.02  # the same in whole-body re-seed fits (moving whole chains)
+    inside_sigma: float = 0.02  # metres
+    inside_chain: bool = False  # the inside term moves the sample's whole chain (whole-body re-seeds)
+    head_gain: float = 1.0  # weight of the head's points relative to the others' (the head is never clothed)
+    knee_min: float = 0.05  # radians: the knees bend forward only (flexion about the thigh's local y)
+    knee_limit: float = 2.0  # weight of the one-sided knee limit (share of the data weight per rad^2)
     torso_guard: float = 0.0  # > 0: hull points this deep in the Body/Waist core are not the arms' (off: 1.0 helps plain takes, not kimono)
+
+
+@dataclass
+class HullLookup:
+    """The frame's hull for model-to-data terms: a dense occupancy box and a KD-tree of the
+    (coarse) hull points. The body lies inside the hull, so a part of the model outside it is
+    certainly misplaced, whatever the clothes."""
+
+    lo: np.ndarray  # world position of the box's voxel (0, 0, 0) centre
+    voxel: float
+    occupied: np.ndarray  # dense bool box
+    tree: cKDTree
+    pts: np.ndarray
+
+    @classmethod
+    def build(cls, idx: np.ndarray, grid, pts: np.ndarray) -> "HullLookup":
+        lo = idx.min(axis=0)
+        occ = np.zeros(tuple(idx.max(axis=0) - lo + 1), dtype=bool)
+        occ[idx[:, 0] - lo[0], idx[:, 1] - lo[1], idx[:, 2] - lo[2]] = True
+        return cls(grid.centres(lo[None])[0], float(grid.voxel), occ, cKDTree(pts), pts)
+
+    def inside(self, x: np.ndarray) -> np.ndarray:
+        """Whether world points ``(N, 3)`` fall in occupied voxels."""
+        i = np.floor((x - self.lo) / self.voxel + 0.5).astype(np.int64)
+        ok = np.all((i >= 0) & (i < np.array(self.occupied.shape)), axis=1)
+        out = np.zeros(len(x), dtype=bool)
+        out[ok] = self.occupied[i[ok, 0], i[ok, 1], i[ok, 2]]
+        return out
+
+
+def shin_lines(pts: np.ndarray, idx: np.ndarray, model: BodyModel, W: np.ndarray, o: np.ndarray,
+               step: float = 0.04, top: float = 0.6, gate: float = 0.15) -> np.ndarray:
+    """Observed lower legs under a robe: the two separate blobs of hull voxels nearest the
+    floor, grown upward while they stay separate, give each shin a point its core centre line
+    passes through (the centroid of the blob above the foot) when they merge below the
+    predicted knees (bare legs stay separate up to the knees and need no such help).
+
+    Returns ``(11, 3)`` points (NaN rows for parts without one, and when the legs are not
+    seen as two blobs near the predicted shins)."""
+    from scipy import ndimage
+
+    out = np.full((P, 3), np.nan)
+    shins = np.flatnonzero(np.isfinite(model.slab_top))
+    if len(shins) != 2:
+        return out
+    z0 = float(pts[:, 2].min())
+    foot = float(np.nanmax(model.slab_top)) - z0  # height of the feet band at frame 0
+    knee = min(o[i][2] for i in shins) - 0.05  # stop below the predicted knees
+    def two_blobs(h: float):
+        sel = np.flatnonzero(pts[:, 2] < z0 + h)
+        if len(sel) < 40:
+            return None
+        loc = idx[sel] - idx[sel].min(axis=0)
+        dense = np.zeros(tuple(loc.max(axis=0) + 1), dtype=bool)
+        dense[loc[:, 0], loc[:, 1], loc[:, 2]] = True
+        comp, n = ndimage.label(dense)
+        if n < 2:
+            return None
+        c = comp[loc[:, 0], loc[:, 1], loc[:, 2]]
+        sizes = np.bincount(c, minlength=n + 1)
+        sizes[0] = 0
+        big = np.argsort(sizes)[::-1][:2]
+        return None if sizes[big[1]] < 0.25 * sizes[big[0]] else (sel, c, big, h)
+
+    hmax = min(top, knee - z0)
+    if hmax <= foot or two_blobs(hmax) is not None:  # bare legs up to the knees: no help needed
+        return out
+    best = None
+    h = foot + step
+    covered = False  # the legs merge into one blob below the knees (a robe)
+    while z0 + h <= min(z0 + top, knee):
+        sel = np.flatnonzero(pts[:, 2] < z0 + h)
+        loc = idx[sel] - idx[sel].min(axis=0)
+        dense = np.zeros(tuple(loc.max(axis=0) + 1), dtype=bool)
+        dense[loc[:, 0], loc[:, 1], loc[:, 2]] = True
+        comp, n = ndimage.label(dense)
+        if n < 2:
+            covered = True
+            break
+        c = comp[loc[:, 0], loc[:, 1], loc[:, 2]]
+        sizes = np.bincount(c, minlength=n + 1)
+        sizes[0] = 0
+        big = np.argsort(sizes)[::-1][:2]
+        if sizes[big[1]] < 0.25 * sizes[big[0]]:
+            covered = True
+            break
+        best = (sel, c, big, h)
+        h += step
+    if best is None or not covered:  # bare legs: the shins' own voxels tell them well enough
+        return out
+    sel, c, big, h = best
+    band = pts[sel][:, 2] >= z0 + foot
+    cents = []
+    for b in big:
+        m = (c == b) & band
+        if m.sum() < 20:
+            return out
+        cents.append(pts[sel][m].mean(axis=0))
+    cents = np.array(cents)
+    # match to the shins by the distance of each centroid to each predicted shin bone
+    def dline(i, x):
+        v = x - o[i]
+        t = np.clip(v @ W[i][:, 0], 0.0, model.bone_length[i])
+        return float(np.linalg.norm(v - t * W[i][:, 0]))
+    d = np.array([[dline(i, x) for x in cents] for i in shins])
+    match = (0, 1) if d[0, 0] + d[1, 1] <= d[0, 1] + d[1, 0] else (1, 0)
+    for k, i in enumerate(shins):
+        if d[k, match[k]] < gate:
+            out[i] = cents[match[k]]
+    return out
+
+
+def centre_samples(model: BodyModel, n: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Points on the parts' core centre lines, in the parts' frames: part index ``(S,)`` and
+    local points ``(S, 3)``; free ends stop half a radius short of the surface."""
+    parts, loc = [], []
+    for i in range(P):
+        a, b, cy, cz, ry, rz, re, ty, tz, phi, rb = model.core[i]
+        start, end = shp.EXTEND[i]
+        x0 = a + 0.5 * re if start else 0.0
+        x1 = b - 0.5 * rb if end else model.bone_length[i]
+        x = np.linspace(x0, x1, n)
+        c, sn = np.cos(phi), np.sin(phi)
+        yr, zr = cy + ty * x, cz + tz * x  # centre on the turned axes
+        loc.append(np.stack([x, c * yr - sn * zr, sn * yr + c * zr], axis=1))
+        parts += [i] * n
+    return np.array(parts), np.concatenate(loc)
 
 
 def coarse_points(idx: np.ndarray, pts: np.ndarray, factor: int = 3) -> tuple[np.ndarray, np.ndarray]:
@@ -267,6 +406,8 @@ def fit_articulated(
     params: FitParams = FitParams(),
     active: np.ndarray | None = None,
     feet: np.ndarray | None = None,
+    hull: HullLookup | None = None,
+    lines: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Articulated Gauss-Newton fit of the model to (coarse) hull points.
 
@@ -278,6 +419,8 @@ def fit_articulated(
     active : (11,) bool, parts whose joint may move (default all).
     feet : (11, 3) observed centroids of the feet near the floor (NaN rows elsewhere), matched to
         ``model.foot_anchor`` points fixed in the shins' frames.
+    hull : the frame's hull; points on the parts' centre lines that fall outside it are pulled
+        to the nearest hull point (the body is inside the hull).
 
     Returns
     -------
@@ -313,6 +456,8 @@ def fit_articulated(
             q = v @ Wk
             e, G = _section_residuals(q, secs[k], *flags[k])
             w = weight[sel] * np.clip(1.0 - (dist[sel] / cut) ** 2, 0.0, None) ** 2
+            if i == 0:
+                w = w * params.head_gain
             n = len(sel)
             chain = kin.CHAIN[i]
             cols = np.concatenate([np.arange(3)] + [np.arange(3 + 3 * a, 6 + 3 * a) for a in chain])
@@ -382,6 +527,30 @@ def fit_articulated(
                     Ja[:, 3 + 3 * a : 6 + 3 * a] = -kin.skew(x - o[a])
                 H += wf * Ja.T @ Ja
                 g += wf * Ja.T @ (x - feet[i])
+        if lines is not None and params.line_weight > 0:
+            # each observed lower-leg centroid lies on its shin's core centre line (the frame-0
+            # centre of its voxels; perpendicular residual)
+            wl = params.line_weight * wtot / params.foot_sigma**2
+            for i in range(P):
+                if not np.all(np.isfinite(lines[i])):
+                    continue
+                _, _, cy, cz, _, _, _, ty, tz, phi, _ = model.core[i]
+                cs, sn = np.cos(phi), np.sin(phi)
+                t = float(np.clip((lines[i] - o[i]) @ W[i][:, 0], 0.0, model.bone_length[i]))
+                yr, zr = cy + ty * t, cz + tz * t
+                x = o[i] + W[i] @ np.array([t, cs * yr - sn * zr, sn * yr + cs * zr])
+                u = W[i] @ np.array([1.0, cs * ty - sn * tz, sn * ty + cs * tz])
+                u /= np.linalg.norm(u)
+                Ja = np.zeros((3, 3 + 3 * P))
+                Ja[:, 0:3] = np.eye(3)
+                for a in kin.CHAIN[i]:
+                    Ja[:, 3 + 3 * a : 6 + 3 * a] = -kin.skew(x - o[a])
+                Pp = np.eye(3) - np.outer(u, u)
+                Jp = Pp @ Ja
+                H += wl * Jp.T @ Jp
+                g += wl * Jp.T @ (Pp @ (x - lines[i]))
+        if hull is not None and params.inside_weight > 0:
+            _add_inside_term(H, g, model, W, o, hull, params.inside_weight * wtot / params.inside_sigma**2, act, params.inside_chain)
         # priors: stay near the previous pose; twist about the bone costs more
         lam = params.prior * wtot
         for a in range(P):
@@ -396,6 +565,8 @@ def fit_articulated(
         dev = kin.matrix_to_rotvec(np.einsum("pij,pkj->pik", Rrel, Rrest))
         for a in range(1, P):
             lr = (params.rest_torso if a in _TORSO else params.rest_limb) * wtot
+            if a == 6 and params.rest_waist is not None:
+                lr = params.rest_waist * wtot
             sl = slice(3 + 3 * a, 6 + 3 * a)
             H[sl, sl] += lr * np.eye(3)
             g[sl] += lr * (W[kin.PARENT_INDEX[a]] @ dev[a])
@@ -404,6 +575,14 @@ def fit_articulated(
                 lh = params.hinge * wtot
                 H[sl, sl] += lh * Wp @ _OFF_HINGE @ Wp.T
                 g[sl] += lh * Wp @ (_OFF_HINGE @ dev[a])
+            if a in _KNEES and params.knee_limit > 0:
+                # one-sided: a knee bent backwards is pushed to the smallest forward bend
+                theta = float(ang[a, 1])
+                if theta < params.knee_min:
+                    y = W[kin.PARENT_INDEX[a]][:, 1]
+                    lk = params.knee_limit * wtot
+                    H[sl, sl] += lk * np.outer(y, y)
+                    g[sl] += lk * y * (theta - params.knee_min)
         lt = params.root_prior * wtot / 0.01
         H[0:3, 0:3] += lt * np.eye(3)
         g[0:3] += lt * acc_t
@@ -420,6 +599,37 @@ def fit_articulated(
     W, o = model.frames(ang, rt)
     part, dist, _ = assign(pts, W, o, model, params.torso_guard)
     return ang, rt, {"assign": part, "dist": dist}
+
+
+def _add_inside_term(H: np.ndarray, g: np.ndarray, model: BodyModel, W: np.ndarray, o: np.ndarray, hull: HullLookup, w: float, act: np.ndarray, chain: bool = False) -> None:
+    """Gauss-Newton terms pulling centre-line samples that lie outside the hull onto the nearest
+    hull point (only samples of parts that may move). Each sample moves its own part's joint
+    only (the head: also the root), so a limb thrown out does not drag the torso with it;
+    with ``chain`` (a whole-body re-seed) it moves the whole chain."""
+    sp, loc = centre_samples(model)
+    keep = act[sp]
+    sp, loc = sp[keep], loc[keep]
+    x = o[sp] + np.einsum("sij,sj->si", W[sp], loc)
+    out = ~hull.inside(x)
+    if not out.any():
+        return
+    _, j = hull.tree.query(x[out])
+    for s_, xs, target in zip(sp[out], x[out], hull.pts[j]):
+        Ja = np.zeros((3, 3 + 3 * P))
+        if s_ == 0 or chain:
+            Ja[:, 0:3] = np.eye(3)
+        for a in kin.CHAIN[s_] if chain else [s_]:
+            Ja[:, 3 + 3 * a : 6 + 3 * a] = -kin.skew(xs - o[a])
+        H += w * Ja.T @ Ja
+        g += w * Ja.T @ (xs - target)
+
+
+def outside_share(model: BodyModel, W: np.ndarray, o: np.ndarray, hull: HullLookup) -> np.ndarray:
+    """Share ``(11,)`` of each part's centre-line samples outside the hull (0 for a part that
+    sits in the body; a part mostly outside is lost)."""
+    sp, loc = centre_samples(model)
+    x = o[sp] + np.einsum("sij,sj->si", W[sp], loc)
+    return np.bincount(sp, weights=(~hull.inside(x)).astype(float), minlength=P) / np.bincount(sp, minlength=P)
 
 
 #: Limb chains (root part, child part) that can be lost and re-seeded.
@@ -441,6 +651,21 @@ def _turn_towards(x: np.ndarray, d: np.ndarray) -> np.ndarray:
     return ax / s * np.arctan2(s, c)
 
 
+def limb_reach(model: BodyModel, a: int, c: int, cut: float) -> float:
+    """Radius about the joint of limb ``(a, c)`` holding every point within normalised distance
+    ``cut`` of its cores (and the child's extra core), whatever the limb's angles."""
+
+    def section_reach(sec: np.ndarray) -> float:
+        lo, hi, cy, cz, ry, rz, re, ty, tz, _, rb = sec
+        x = max(abs(lo) + cut * re, abs(hi) + cut * rb)
+        return x + np.hypot(abs(cy) + abs(ty) * x, abs(cz) + abs(tz) * x) + cut * max(ry, rz)
+
+    r = max(section_reach(model.core[a]), model.bone_length[a] + section_reach(model.core[c]))
+    if np.isfinite(model.extra_core[c, 0]):
+        r = max(r, model.bone_length[a] + np.linalg.norm(model.extra_offset[c]) + section_reach(model.extra_core[c]))
+    return float(r)
+
+
 def reseed_limbs(
     model: BodyModel,
     pts: np.ndarray,
@@ -455,6 +680,8 @@ def reseed_limbs(
     feet: np.ndarray | None = None,
     unexplained_ratio: float = 0.3,
     max_fits: int = 4,
+    hull: HullLookup | None = None,
+    lines: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
     """Detect limbs whose fit degraded and re-seed them.
 
@@ -487,11 +714,14 @@ def reseed_limbs(
                     far[int(i)] = anchors[k]
     fits = 0
     order = sorted(LIMBS, key=lambda l: min(ratio[l[0]], ratio[l[1]]))
+    cut = max(params.cutoff, params.cutoff_start)
     for a, c in order:
         if fits >= max_fits:
             break
         W, o = model.frames(ang, rt)
         joint, elbow = o[a], o[c]
+        # only the points the limb can reach matter to a fit with only the limb free
+        sub = np.flatnonzero(np.linalg.norm(pts - joint, axis=1) <= limb_reach(model, a, c, cut))
         reach = model.bone_length[a] + model.section[c, 1]
         near = np.linalg.norm(pts - joint, axis=1) < reach
         free = near & (dist > params.cutoff)
@@ -526,16 +756,58 @@ def reseed_limbs(
             a2, r2 = apply_update(ang, rt, W, np.zeros(3), delta)
             if straight:
                 a2[c] = model.rest_angle[c]
-            a2, r2, inf2 = fit_articulated(model, pts, weight, a2, r2, anchors, replace(params, n_iter=4), active=active, feet=feet)
-            h2 = inlier_weight(inf2["assign"], inf2["dist"], weight, params.cutoff)
+            a2, r2, inf2 = fit_articulated(model, pts[sub], weight[sub], a2, r2, anchors, replace(params, n_iter=4), active=active, feet=feet, hull=hull, lines=lines)
+            h2 = inlier_weight(inf2["assign"], inf2["dist"], weight[sub], params.cutoff)
             if h2[a] + h2[c] > gain * best[0]:
                 best = (h2[a] + h2[c], a2, r2, inf2)
         if best[1] is not ang:
-            _, ang, rt, info = best
-            part, dist = info["assign"], info["dist"]
+            _, ang, rt, _ = best
+            W, o = model.frames(ang, rt)
+            part, dist, _ = assign(pts, W, o, model, params.torso_guard)
+            info = {"assign": part, "dist": dist}
             have = inlier_weight(part, dist, weight, params.cutoff)
             out[[a, c]] = 1
     return ang, rt, info, out
+
+
+def hull_seeds(model: BodyModel, pts: np.ndarray, weight: np.ndarray, angles: np.ndarray, n_yaw: int = 8) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Whole-body starting poses from the hull alone: the head top at the top of the trunk (the
+    highest points near the hull's vertical axis), the torso upright as at frame 0 and turned
+    to ``n_yaw`` headings, the limbs as in ``angles``."""
+    c = np.average(pts[:, :2], axis=0, weights=weight)
+    near = np.linalg.norm(pts[:, :2] - c, axis=1) < 0.25
+    if near.sum() < 4:
+        return []
+    top = float(pts[near, 2].max())
+    cap = near & (pts[:, 2] > top - 0.1)
+    # the head's core reaches -a above the head-top joint (the top of the frame-0 head voxels)
+    root = np.r_[np.average(pts[cap, :2], axis=0, weights=weight[cap]), top + min(float(model.core[0, 0]), 0.0)]
+    R0 = kin.rotvec_to_matrix(model.rest_angle[0])
+    out = []
+    for k in range(n_yaw):
+        a = np.asarray(angles, dtype=np.float64).copy()
+        a[0] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(np.array([0.0, 0.0, 2 * np.pi * k / n_yaw])) @ R0)
+        a[1], a[6] = model.rest_angle[1], model.rest_angle[6]
+        out.append((a, root.copy()))
+    return out
+
+
+def body_lost(model: BodyModel, W: np.ndarray, o: np.ndarray, have: np.ndarray, hull: HullLookup | None, lost_ratio: float = 0.75) -> bool:
+    """Whether the body as a whole is lost: its cores explain less than ``lost_ratio`` of their
+    frame-0 weight, the head explains less than a third of its own, or the head, body or waist
+    centre line lies mostly outside the hull."""
+    if have.sum() < lost_ratio * model.core_weight.sum() or have[0] < model.core_weight[0] / 3:
+        return True
+    return hull is not None and bool(outside_share(model, W, o, hull)[[0, 1, 6]].max() > 0.5)
+
+
+def _body_score(model: BodyModel, ang: np.ndarray, rt: np.ndarray, info: dict, weight: np.ndarray, params: FitParams, hull: HullLookup | None) -> float:
+    """Weight the cores explain, less the frame-0 weight of the parts lying outside the hull."""
+    h = inlier_weight(info["assign"], info["dist"], weight, params.cutoff)
+    if hull is None:
+        return float(h.sum())
+    W, o = model.frames(ang, rt)
+    return float(h.sum() - (outside_share(model, W, o, hull) * model.core_weight).sum())
 
 
 def reseed_body(
@@ -551,29 +823,46 @@ def reseed_body(
     lost_ratio: float = 0.75,
     n_yaw: int = 8,
     gain: float = 1.1,
+    hull: HullLookup | None = None,
+    lines: np.ndarray | None = None,
+    skin: "Callable[[np.ndarray, np.ndarray], float] | None" = None,
+    seed_angles: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict, bool]:
-    """Re-seed the whole body when its cores explain less than ``lost_ratio`` of the weight they
-    explained at frame 0: the pose is turned about the vertical through the pelvis by ``n_yaw``
-    angles (a spin the fit did not follow) and re-fitted; the best is kept when it explains
-    ``gain`` times more. Returns angles, root, info and whether the body was re-seeded."""
-    have = inlier_weight(info["assign"], info["dist"], weight, params.cutoff).sum()
-    if have >= lost_ratio * model.core_weight.sum():
-        return angles, root, info, False
+    """Re-seed the whole body when it is lost (:func:`body_lost`): candidates are the pose
+    turned about the vertical through the pelvis by ``n_yaw`` angles (a spin the fit did not
+    follow) and upright poses seeded from the hull (:func:`hull_seeds`, limbs from
+    ``seed_angles``, default ``angles``: pass the pose before the fit), each re-fitted; the
+    best (weight explained, less the parts outside the hull, plus ``skin(W, o)``: the share
+    of the skin anchors seen where the pose puts them, times a tenth of the frame-0 weight) is
+    kept when it scores ``gain`` times better. Returns angles, root, info and whether the body
+    was re-seeded."""
+    have = inlier_weight(info["assign"], info["dist"], weight, params.cutoff)
     W, o = model.frames(angles, root)
+    if not body_lost(model, W, o, have, hull, lost_ratio):
+        return angles, root, info, False
     pelvis = o[6] + W[6][:, 0] * model.bone_length[6]
-    best = (gain * have, angles, root, info)
+    cands = []
     for k in range(1, n_yaw):
-        yaw = 2 * np.pi * k / n_yaw
         delta = np.zeros((P, 3))
-        delta[0] = np.array([0.0, 0.0, yaw])
+        delta[0] = np.array([0.0, 0.0, 2 * np.pi * k / n_yaw])
         # turning the root about the pelvis: rotate about the head top, then shift back
         Rz = kin.rotvec_to_matrix(delta[0])
         a2, r2 = apply_update(angles, root, W, np.zeros(3), delta)
-        r2 = pelvis + Rz @ (root - pelvis)
-        a2, r2, inf2 = fit_articulated(model, pts, weight, a2, r2, None, replace(params, n_iter=3), feet=feet)
-        h2 = inlier_weight(inf2["assign"], inf2["dist"], weight, params.cutoff).sum()
-        if h2 > best[0]:
-            best = (h2, a2, r2, inf2)
+        cands.append((a2, pelvis + Rz @ (root - pelvis)))
+    cands += hull_seeds(model, pts, weight, angles if seed_angles is None else seed_angles, n_yaw)
+    bonus = 0.1 * float(model.core_weight.sum())
+
+    def score(a_, r_, inf_):
+        sc = _body_score(model, a_, r_, inf_, weight, params, hull)
+        return sc if skin is None else sc + bonus * skin(*model.frames(a_, r_))
+
+    s0 = score(angles, root, info)
+    best = (s0 + (gain - 1.0) * abs(s0), angles, root, info)
+    for a2, r2 in cands:
+        a2, r2, inf2 = fit_articulated(model, pts, weight, a2, r2, None, replace(params, n_iter=4, inside_chain=True, inside_weight=params.reseed_inside_weight), feet=feet, hull=hull, lines=lines)
+        s2 = score(a2, r2, inf2)
+        if s2 > best[0]:
+            best = (s2, a2, r2, inf2)
     if best[1] is angles:
         return angles, root, info, False
     return best[1], best[2], best[3], True

@@ -112,10 +112,32 @@ def keep_largest(box: Box, labels: np.ndarray, fixed: np.ndarray | None = None) 
     lab = grow_into(box, lab)
     left = lab == 0
     if left.any() and (~left).any():
-        tree = cKDTree(local[~left])
-        _, j = tree.query(local[left])
-        lab[left] = lab[~left][j]
+        lab[left] = lab[_nearest_labelled(box, left, margin=8)]
     return lab
+
+
+def _nearest_labelled(box: Box, left: np.ndarray, margin: int) -> np.ndarray:
+    """Index of the nearest voxel not in ``left`` for every voxel in ``left`` (exact).
+
+    Labelled voxels within ``margin`` of the bounding box of ``left`` answer the queries they
+    answer within ``margin``; the rest query the labelled set's boundary (the nearest voxel of a
+    set to a point outside it lies on its boundary)."""
+    local = box.local
+    q = local[left]
+    lo, hi = q.min(axis=0) - margin, q.max(axis=0) + margin
+    near = np.flatnonzero(~left & np.all((local >= lo) & (local <= hi), axis=1))
+    out = np.full(len(q), -1, dtype=np.int64)
+    if len(near):
+        d, j = cKDTree(local[near]).query(q, distance_upper_bound=margin + 0.5)
+        ok = np.isfinite(d) & (d <= margin)
+        out[ok] = near[j[ok]]
+    if np.any(out < 0):
+        rest = out < 0
+        dense = box.dense(~left, dtype=bool)
+        cand = np.flatnonzero(~left & ~box.gather(ndimage.binary_erosion(dense)))
+        _, j = cKDTree(local[cand]).query(q[rest])
+        out[rest] = cand[j]
+    return out
 
 
 def nearest_labels(prev_idx: np.ndarray, prev_labels: np.ndarray, idx: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:

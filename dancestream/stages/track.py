@@ -10,9 +10,13 @@ sections (calibrated at frame 0 so that the frame-0 pose is a fixed point), star
 constant-velocity prediction that is also the prior; the twist of round parts comes from the
 children because the tree is solved jointly; neck/spine springs, hinge knees and elbows; skin
 anchors (face point, hand-to-wrist distance) gated around the prediction and scored by size and
-colour; the feet seen near the floor anchor the shins. Limbs whose fit degrades are re-seeded
-(:func:`~dancestream.stages.fitting.reseed_limbs`), the whole body re-oriented when it is lost
-(:func:`~dancestream.stages.fitting.reseed_body`). Labels are not copied from frame to frame:
+colour; the feet seen near the floor anchor the shins, and under a robe the lower legs seen
+below its hem give each shin a line (:func:`~dancestream.stages.fitting.shin_lines`); the knees
+bend forward only. Limbs whose fit degrades are re-seeded
+(:func:`~dancestream.stages.fitting.reseed_limbs`); when the body is lost (little of the hull
+explained, head lost, or head/body/waist outside the hull) it is re-seeded from the hull and
+from turned copies of the pose (:func:`~dancestream.stages.fitting.reseed_body`), and the
+velocities of re-seeded parts are zeroed. Labels are not copied from frame to frame:
 they follow from the fitted pose (a person's rule: containing section, then bone projection,
 then distance), then the connectivity clean-up. ``labels/provisional`` holds the labels of the
 predicted pose.
@@ -102,6 +106,22 @@ def fit_scores(model: BodyModel, W: np.ndarray, o: np.ndarray, pts: np.ndarray, 
 def anchor_positions(model: BodyModel, W: np.ndarray, o: np.ndarray) -> np.ndarray:
     """Model positions ``(3, 3)`` of the skin anchors for frames ``(W, o)`` (NaN when unknown)."""
     return np.array([o[i] + W[i] @ model.skin_offset[i] for i in ANCHOR_PART])
+
+
+def skin_agreement(model: BodyModel, W: np.ndarray, o: np.ndarray, regions: sk.SkinRegions, radius: float = 0.08) -> float:
+    """Share of the skin anchors (with a frame-0 region) that have a skin region of a similar
+    size (within a factor 3) within ``radius`` of where the pose puts them."""
+    pos = anchor_positions(model, W, o)
+    n = hit = 0
+    for k, i in enumerate(ANCHOR_PART):
+        if not (np.all(np.isfinite(pos[k])) and model.skin_size[i] > 0):
+            continue
+        n += 1
+        if len(regions.size):
+            d = np.linalg.norm(regions.centroid - pos[k], axis=1)
+            ok = (d < radius) & (np.abs(np.log(regions.size / model.skin_size[i])) < np.log(3.0))
+            hit += int(ok.any())
+    return hit / n if n else 0.0
 
 
 def frame0_anchors(regions: sk.SkinRegions, idx: np.ndarray, labels: np.ndarray, grid, joints: np.ndarray) -> np.ndarray:
@@ -339,13 +359,22 @@ class EllipsoidTracker(FoldStage):
         cpts, cw, inv = coarse_with_inverse(idx, pts, static.coarse)
         prov_c, _, _ = ft.assign(cpts, W0, o0, m)
         feet = ini.feet_observed(pts, idx, m, W0, o0) if static.feet else None
-        ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, anchors, static.fit, feet=feet)
+        hull = ft.HullLookup.build(idx, grid, cpts)
+        lines = ft.shin_lines(pts, idx, m, W0, o0) if static.feet else None
+        kw = dict(feet=feet, hull=hull, lines=lines)
+        ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, anchors, static.fit, **kw)
         whole = False
         if not np.all(np.asarray(prev["pose/reseeded"]) == 1):  # at most every other frame
-            ang, root, info, whole = ft.reseed_body(m, cpts, cw, ang, root, info, anchors, static.fit, feet=feet)
-        ang, root, info, reseeded = ft.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, feet=feet)
+            ang, root, info, whole = ft.reseed_body(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
+                                                    skin=lambda W, o: skin_agreement(m, W, o, regions), seed_angles=ang0)
+        ang, root, info, reseeded = ft.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw)
         if whole:
             reseeded[:] = 1
+        vel = velocities(ang1, root1, ang, root)
+        # a re-seed is a jump, not motion: it must not be extrapolated into the next frame
+        vel["pose/angle_velocity"][reseeded > 0] = 0.0
+        if whole:
+            vel["pose/root_velocity"][:] = 0.0
         W, o = m.frames(ang, root)
         final = lb.key_labels_blocked(pts, inv, cpts, W, o, m.section, n_cand=2)
         final = lb.keep_largest(box, final)
@@ -358,7 +387,7 @@ class EllipsoidTracker(FoldStage):
             "pose/skin_position": anchors,
             "pose/skin_size": skin_size,
             "pose/reseeded": reseeded,
-            **velocities(ang1, root1, ang, root),
+            **vel,
         }
 
 
