@@ -96,14 +96,22 @@ def test_published_variant_runs_and_labels(phantom_take):
     assert label_scores(lab, truth[3], occ)["accuracy"] > 0.7
 
 
-def test_static_outputs_match_model(phantom_take):
+@pytest.mark.parametrize("skin_model", [False, True])
+def test_static_outputs_match_model(phantom_take, skin_model):
     g, mot, frames, _ = phantom_take
     ctx = _context(g, mot[0], N_FRAMES)
-    st = EllipsoidTracker()
-    model, _ = st.init(st.setup(ctx), frames[0])
+    st = EllipsoidTracker(skin_model=skin_model)
+    static = st.setup(ctx)
+    model, out0 = st.init(static, frames[0])
     decl = st.static_outputs(ctx)
+    assert ("model/skin_model" in decl) == skin_model
+    out1 = st.step(static, model, out0, frames[1])  # the stored skin model (if any) is used
+    assert np.linalg.norm(out1["pose/joint_position"] - mot[1], axis=1).max() < 0.1
     assert set(model) == set(decl)
     for k, v in decl.items():
+        if k == "model/skin_model":  # one flat vector (the take's skin colours), not per part
+            assert model[k].shape == (v.sizes["skin_value"],) and np.all(np.isfinite(model[k])), k
+            continue
         assert model[k].shape[0] == 11 and v.dims[0] == "part" and len(v.dims) == model[k].ndim, k
 
 

@@ -71,6 +71,33 @@ class TrackerStatic:
     velocity: float = 0.6
     reacquire: bool = False
     feet: bool = True
+    skin_model: bool = False
+
+
+SKIN_VALUES = int(np.prod(sk.BINS)) + 9  # length of skin.SkinModel.to_array()
+
+
+def _joint_anchors(joints: np.ndarray) -> np.ndarray:
+    """Where the face and hands are for joints ``(16, 3)``: head centre and wrists (ANCHORS order)."""
+    j = {n: joints[JOINTS.index(n)] for n in ("head_top", "neck", "r_wrist", "l_wrist")}
+    return np.array([(j["head_top"] + j["neck"]) / 2, j["r_wrist"], j["l_wrist"]])
+
+
+def _learn_skin(static: "TrackerStatic", inputs: dict[str, np.ndarray], idx: np.ndarray, joints: np.ndarray) -> "sk.SkinModel | None":
+    """The take's skin model from frame 0, or None (switched off, or no skin found)."""
+    if not (static.skin_model and static.recover):
+        return None
+    try:
+        return sk.learn_skin_model(inputs["colour/surface"], inputs["colour/rgb"], static.grid, joints, occupied=idx)
+    except DanceError:
+        return None
+
+
+def _stored_skin(model: dict) -> "sk.SkinModel | None":
+    a = model.get("model/skin_model")
+    if a is None or not np.all(np.isfinite(a)):
+        return None
+    return sk.SkinModel.from_array(a)
 
 
 def _frame_inputs(grid, inputs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -168,6 +195,13 @@ class EllipsoidTracker(FoldStage):
         Block size (voxels) of the points used by the articulated fit (default: about 4 cm).
     velocity : float
         Damping of the constant-velocity prediction (0: start from the previous pose).
+    skin_model : bool
+        Learn the take's skin colour at frame 0 (:func:`dancestream.stages.skin.learn_skin_model`,
+        stored as ``model/skin_model``) and search the face and hands with it near their
+        predicted positions only (recover=True); else the fixed YCrCb box everywhere. Off by
+        default: it finds the anchors far more often (98-100% vs 65-79% of frames) but the fit's
+        anchor weights are not tuned for it yet (300-frame plain seed 5: 28 -> 21 failure frames;
+        seed 7: 43 -> 123).
     feet : bool
         Use the feet (the two blobs near the floor) as anchors of the shins.
     reacquire : bool
@@ -198,9 +232,13 @@ class EllipsoidTracker(FoldStage):
         }
 
     def static_outputs(self, ctx: Context) -> dict[str, Var]:
-        return {
-            f"model/{k}": Var(dims, "float64", sizes=sizes) for k, (dims, sizes) in BodyModel.store_dims().items()
-        }
+        out = {f"model/{k}": Var(dims, "float64", sizes=sizes) for k, (dims, sizes) in BodyModel.store_dims().items()}
+        if self._skin_model():
+            out["model/skin_model"] = Var(("skin_value",), "float64", attrs={"long_name": "skin colour model (skin.SkinModel.to_array; NaN: none)"}, sizes={"skin_value": SKIN_VALUES})
+        return out
+
+    def _skin_model(self) -> bool:
+        return bool(self.params.get("skin_model", False)) and bool(self.params.get("recover", True))
 
     def setup(self, ctx: Context) -> TrackerStatic:
         mode = self.params.get("init")
@@ -215,7 +253,7 @@ class EllipsoidTracker(FoldStage):
         coarse = self.params.get("coarse") or max(1, int(round(0.04 / ctx.grid.voxel)))
         return TrackerStatic(ctx.grid, j0, mode, bool(self.params.get("recover", True)), fit, int(coarse),
                              float(self.params.get("velocity", 0.6)), bool(self.params.get("reacquire", False)),
-                             bool(self.params.get("feet", True)))
+                             bool(self.params.get("feet", True)), bool(self.params.get("skin_model", False)))
 
     # ------------------------------------------------------------------------------------ frame 0
     def init(self, static: TrackerStatic, inputs: dict[str, np.ndarray]) -> tuple[dict, dict]:
@@ -229,6 +267,9 @@ class EllipsoidTracker(FoldStage):
 
             joints = auto_joints(idx, pts, regions, grid)
         labels, _ = ini.label_frame0(idx, pts, joints)
+        skm = _learn_skin(static, inputs, idx, joints)
+        if skm is not None:
+            regions = sk.skin_regions(inputs["colour/surface"], inputs["colour/rgb"], grid, occupied=idx, model=skm, near=_joint_anchors(joints))
         model, ang, root = model_from_labels(joints, pts, labels)
         model.core = ini.core_sections(pts, labels, joints)
         model.extra_core, model.extra_axes, model.extra_offset = ini.foot_cores(pts, labels, joints)
@@ -262,14 +303,17 @@ class EllipsoidTracker(FoldStage):
             "pose/angle_velocity": np.zeros((P, 3)),
             "pose/root_velocity": np.zeros(3),
         }
-        return model.to_store(), out
+        stored = model.to_store()
+        if static.skin_model and static.recover:
+            stored["model/skin_model"] = np.full(SKIN_VALUES, np.nan) if skm is None else skm.to_array()
+        return stored, out
 
     # ---------------------------------------------------------------------------------- frame t
     def step(self, static: TrackerStatic, model: dict, prev: dict, inputs: dict) -> dict:
         m = BodyModel.from_store(model)
         with single_thread():
             if static.recover:
-                return self._step_recover(static, m, prev, inputs)
+                return self._step_recover(static, m, prev, inputs, _stored_skin(model) if static.skin_model else None)
             return self._step_published(static, m, prev, inputs)
 
     def _step_published(self, static: TrackerStatic, m: BodyModel, prev: dict, inputs: dict) -> dict:
@@ -311,7 +355,7 @@ class EllipsoidTracker(FoldStage):
             **velocities(np.asarray(prev["pose/joint_angle"]), np.asarray(prev["pose/joint_position"])[0], ang, root),
         }
 
-    def _step_recover(self, static: TrackerStatic, m: BodyModel, prev: dict, inputs: dict) -> dict:
+    def _step_recover(self, static: TrackerStatic, m: BodyModel, prev: dict, inputs: dict, skm: "sk.SkinModel | None" = None) -> dict:
         grid = static.grid
         idx, pts = _frame_inputs(grid, inputs)
         box = lb.Box(idx)
@@ -323,10 +367,10 @@ class EllipsoidTracker(FoldStage):
         root0 = root1 + k * np.asarray(prev["pose/root_velocity"])
         W0, o0 = m.frames(ang0, root0)
         # skin anchors: gate around the predicted positions, score size and colour
-        regions = sk.skin_regions(inputs["colour/surface"], inputs["colour/rgb"], grid, occupied=idx)
         predicted = anchor_positions(m, W0, o0)
         prev_skin = np.asarray(prev["pose/skin_position"])
         predicted = np.where(np.isfinite(predicted), predicted, prev_skin)
+        regions = sk.skin_regions(inputs["colour/surface"], inputs["colour/rgb"], grid, occupied=idx, model=skm, near=None if skm is None else predicted)
         size0 = np.array([m.skin_size[i] for i in ANCHOR_PART])
         colour0 = np.array([m.skin_colour[i] for i in ANCHOR_PART])
         pick = sk.track_robust(regions, predicted, size0, colour0)
