@@ -115,14 +115,21 @@ def test_static_outputs_match_model(phantom_take, skin_model):
         assert model[k].shape[0] == 11 and v.dims[0] == "part" and len(v.dims) == model[k].ndim, k
 
 
-def test_lost_limb_is_reseeded(phantom_take):
+@pytest.fixture(scope="module")
+def tracked3(phantom_take):
+    """The default tracker over the phantom's first three frames: stage, static, model, last outputs."""
+    g, mot, frames, _ = phantom_take
+    st = EllipsoidTracker()
+    static, model, outs = drive(st, _context(g, mot[0], N_FRAMES), frames[:3])
+    return st, static, model, outs[-1]
+
+
+def test_lost_limb_is_reseeded(phantom_take, tracked3):
     from dancestream.model import kinematics as kin
 
-    g, mot, frames, _ = phantom_take
-    ctx = _context(g, mot[0], N_FRAMES)
-    st = EllipsoidTracker()
-    static, model, outs = drive(st, ctx, frames[:3])
-    prev = dict(outs[-1])
+    _, mot, frames, _ = phantom_take
+    st, static, model, last = tracked3
+    prev = dict(last)
     a = prev["pose/joint_angle"].copy()
     i = 4  # L-UpperArm thrown 70 degrees off
     a[i] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(a[i]) @ kin.rotvec_to_matrix(np.array([0.0, 1.2, 0.0])))
@@ -133,14 +140,12 @@ def test_lost_limb_is_reseeded(phantom_take):
     assert err.max() < 0.06
 
 
-def test_lost_body_is_reseeded_from_the_hull(phantom_take):
+def test_lost_body_is_reseeded_from_the_hull(phantom_take, tracked3):
     from dancestream.model import kinematics as kin
 
-    g, mot, frames, _ = phantom_take
-    ctx = _context(g, mot[0], N_FRAMES)
-    st = EllipsoidTracker()
-    static, model, outs = drive(st, ctx, frames[:3])
-    prev = dict(outs[-1])
+    _, mot, frames, _ = phantom_take
+    st, static, model, last = tracked3
+    prev = dict(last)
     a = prev["pose/joint_angle"].copy()  # the whole body turned 90 degrees and slid 25 cm away
     a[0] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(np.array([0.0, 0.0, np.pi / 2])) @ kin.rotvec_to_matrix(a[0]))
     jp = prev["pose/joint_position"].copy()

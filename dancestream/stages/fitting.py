@@ -161,9 +161,11 @@ def shin_lines(pts: np.ndarray, idx: np.ndarray, model: BodyModel, W: np.ndarray
     z0 = float(pts[:, 2].min())
     foot = float(np.nanmax(model.slab_top)) - z0  # height of the feet band at frame 0
     knee = min(o[i][2] for i in shins) - 0.05  # stop below the predicted knees
-    def two_blobs(h: float):
+    def two_blobs(h: float, min_points: int = 40):
+        """The hull points below ``z0 + h`` if they form two blobs of similar size (with each
+        point's component and the two largest components), else None."""
         sel = np.flatnonzero(pts[:, 2] < z0 + h)
-        if len(sel) < 40:
+        if len(sel) < min_points:
             return None
         loc = idx[sel] - idx[sel].min(axis=0)
         dense = np.zeros(tuple(loc.max(axis=0) + 1), dtype=bool)
@@ -184,22 +186,11 @@ def shin_lines(pts: np.ndarray, idx: np.ndarray, model: BodyModel, W: np.ndarray
     h = foot + step
     covered = False  # the legs merge into one blob below the knees (a robe)
     while z0 + h <= min(z0 + top, knee):
-        sel = np.flatnonzero(pts[:, 2] < z0 + h)
-        loc = idx[sel] - idx[sel].min(axis=0)
-        dense = np.zeros(tuple(loc.max(axis=0) + 1), dtype=bool)
-        dense[loc[:, 0], loc[:, 1], loc[:, 2]] = True
-        comp, n = ndimage.label(dense)
-        if n < 2:
+        blobs = two_blobs(h, min_points=1)  # never empty: z0 is the lowest point
+        if blobs is None:
             covered = True
             break
-        c = comp[loc[:, 0], loc[:, 1], loc[:, 2]]
-        sizes = np.bincount(c, minlength=n + 1)
-        sizes[0] = 0
-        big = np.argsort(sizes)[::-1][:2]
-        if sizes[big[1]] < 0.25 * sizes[big[0]]:
-            covered = True
-            break
-        best = (sel, c, big, h)
+        best = blobs
         h += step
     if best is None or not covered:  # bare legs: the shins' own voxels tell them well enough
         return out
