@@ -11,11 +11,11 @@ constant-velocity prediction that is also the prior; the twist of round parts co
 children because the tree is solved jointly; neck/spine springs, hinge knees and elbows; skin
 anchors (face point, hand-to-wrist distance) gated around the prediction and scored by size and
 colour; the feet seen near the floor anchor the shins, and under a robe the lower legs seen
-below its hem give each shin a line (:func:`~dancestream.stages.fitting.shin_lines`); the knees
+below its hem give each shin a line (:func:`~dancestream.stages.hull_terms.shin_lines`); the knees
 bend forward only. Limbs whose fit degrades are re-seeded
-(:func:`~dancestream.stages.fitting.reseed_limbs`); when the body is lost (little of the hull
+(:func:`~dancestream.stages.reseed.reseed_limbs`); when the body is lost (little of the hull
 explained, head lost, or head/body/waist outside the hull) it is re-seeded from the hull and
-from turned copies of the pose (:func:`~dancestream.stages.fitting.reseed_body`), and the
+from turned copies of the pose (:func:`~dancestream.stages.reseed.reseed_body`), and the
 velocities of re-seeded parts are zeroed. Labels are not copied from frame to frame:
 they follow from the fitted pose (a person's rule: containing section, then bone projection,
 then distance), then the connectivity clean-up. ``labels/provisional`` holds the labels of the
@@ -35,6 +35,8 @@ from dancestream.model import shape as shp
 from dancestream.model.body import ANCHOR_PART, ANCHORS, BodyModel, model_from_labels
 from dancestream.model.skeleton import JOINTS, PARTS, label_attrs
 from dancestream.stages import fitting as ft
+from dancestream.stages import hull_terms as ht
+from dancestream.stages import reseed as rs
 from dancestream.stages import init as ini
 from dancestream.stages import labelling as lb
 from dancestream.stages import skin as sk
@@ -278,7 +280,7 @@ class EllipsoidTracker(FoldStage):
         model.core, model.extra_core = ft.calibrate_sections(model, cpts, cw, ang, root, static.fit)
         W, o = model.frames(ang, root)
         part0, dist0, _ = ft.assign(cpts, W, o, model)
-        model.core_weight = ft.inlier_weight(part0, dist0, cw, static.fit.cutoff)
+        model.core_weight = rs.inlier_weight(part0, dist0, cw, static.fit.cutoff)
         pick = frame0_anchors(regions, idx, labels, grid, joints)
         skin_pos = np.full((len(ANCHORS), 3), np.nan)
         skin_size = np.zeros(len(ANCHORS))
@@ -403,15 +405,15 @@ class EllipsoidTracker(FoldStage):
         cpts, cw, inv = coarse_with_inverse(idx, pts, static.coarse)
         prov_c, _, _ = ft.assign(cpts, W0, o0, m)
         feet = ini.feet_observed(pts, idx, m, W0, o0) if static.feet else None
-        hull = ft.HullLookup.build(idx, grid, cpts)
-        lines = ft.shin_lines(pts, idx, m, W0, o0) if static.feet else None
+        hull = ht.HullLookup.build(idx, grid, cpts)
+        lines = ht.shin_lines(pts, idx, m, W0, o0) if static.feet else None
         kw = dict(feet=feet, hull=hull, lines=lines)
         ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, anchors, static.fit, **kw)
         whole = False
         if not np.all(np.asarray(prev["pose/reseeded"]) == 1):  # at most every other frame
-            ang, root, info, whole = ft.reseed_body(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
+            ang, root, info, whole = rs.reseed_body(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
                                                     skin=lambda W, o: skin_agreement(m, W, o, regions), seed_angles=ang0)
-        ang, root, info, reseeded = ft.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw)
+        ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw)
         if whole:
             reseeded[:] = 1
         vel = velocities(ang1, root1, ang, root)

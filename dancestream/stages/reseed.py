@@ -1,0 +1,256 @@
+"""Re-seeding for the recovering fold: single limbs whose fit degrades, and the whole body when
+it is lost (little of the hull explained, or the centre line outside the hull).
+
+* :func:`reseed_limbs` — a limb that explains too little is re-fitted from turned starts.
+* :func:`body_lost` / :func:`reseed_body` — lost-state test and re-seed from upright hull seeds
+  and turned copies of the pose, scored on weight explained, parts outside the hull and skin.
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Callable
+
+import numpy as np
+
+from dancestream.model import kinematics as kin
+from dancestream.model.body import ANCHOR_PART, BodyModel
+from dancestream.stages.fitting import FitParams, apply_update, assign, fit_articulated
+from dancestream.stages.hull_terms import HullLookup, outside_share
+
+P = 11
+
+
+#: Limb chains (root part, child part) that can be lost and re-seeded.
+LIMBS: tuple[tuple[int, int], ...] = ((2, 3), (4, 5), (7, 8), (9, 10))
+
+
+def inlier_weight(part: np.ndarray, dist: np.ndarray, weight: np.ndarray, cutoff: float) -> np.ndarray:
+    """Weight ``(11,)`` of the points each part explains (normalised core distance < cutoff)."""
+    ok = dist < cutoff
+    return np.bincount(part[ok], weights=weight[ok], minlength=P)
+
+
+def _turn_towards(x: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """World rotation vector turning unit ``x`` onto unit ``d``."""
+    ax = np.cross(x, d)
+    s, c = np.linalg.norm(ax), float(np.clip(x @ d, -1.0, 1.0))
+    if s < 1e-9:
+        return np.zeros(3)
+    return ax / s * np.arctan2(s, c)
+
+
+def limb_reach(model: BodyModel, a: int, c: int, cut: float) -> float:
+    """Radius about the joint of limb ``(a, c)`` holding every point within normalised distance
+    ``cut`` of its cores (and the child's extra core), whatever the limb's angles."""
+
+    def section_reach(sec: np.ndarray) -> float:
+        lo, hi, cy, cz, ry, rz, re, ty, tz, _, rb = sec
+        x = max(abs(lo) + cut * re, abs(hi) + cut * rb)
+        return x + np.hypot(abs(cy) + abs(ty) * x, abs(cz) + abs(tz) * x) + cut * max(ry, rz)
+
+    r = max(section_reach(model.core[a]), model.bone_length[a] + section_reach(model.core[c]))
+    if np.isfinite(model.extra_core[c, 0]):
+        r = max(r, model.bone_length[a] + np.linalg.norm(model.extra_offset[c]) + section_reach(model.extra_core[c]))
+    return float(r)
+
+
+def reseed_limbs(
+    model: BodyModel,
+    pts: np.ndarray,
+    weight: np.ndarray,
+    angles: np.ndarray,
+    root: np.ndarray,
+    info: dict,
+    anchors: np.ndarray | None,
+    params: FitParams = FitParams(),
+    lost_ratio: float = 0.5,
+    gain: float = 1.1,
+    feet: np.ndarray | None = None,
+    unexplained_ratio: float = 0.3,
+    max_fits: int = 4,
+    hull: HullLookup | None = None,
+    lines: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
+    """Detect limbs whose fit degraded and re-seed them.
+
+    A limb (upper arm + forearm, thigh + shin) is *lost* when one of its parts explains less
+    than ``lost_ratio`` of the point weight it explained at frame 0 (``model.core_weight``), when
+    hull points nobody explains within the child's reach of its joint weigh more than
+    ``unexplained_ratio`` of the child's frame-0 weight (a forearm stuck folded while the arm
+    unfolds), or when its hand is seen away from the model's wrist. At most ``max_fits``
+    candidate fits are tried per frame (the most deficient limbs first), bounding the cost.
+    It is then re-seeded from the points nobody explains within its reach (the direction from
+    its joint to their centroid) and from the principal axis of the points currently assigned
+    to it (the paper found the PCA of a part's voxels robust), straightened, and re-fitted with
+    only that limb free. A candidate is kept when the limb explains ``gain`` times more weight.
+
+    Returns angles, root, info and a ``(11,)`` uint8 mask of the re-seeded parts.
+    """
+    ang, rt = angles.copy(), root.copy()
+    part, dist = info["assign"], info["dist"]
+    have = inlier_weight(part, dist, weight, params.cutoff)
+    ratio = have / np.maximum(model.core_weight, 1e-9)
+    out = np.zeros(P, dtype=np.uint8)
+    W, o = model.frames(ang, rt)
+    far = {}
+    if anchors is not None:  # a hand seen away from the model's wrist also tells a lost arm
+        for k, i in enumerate(ANCHOR_PART):
+            if np.all(np.isfinite(anchors[k])) and np.all(np.isfinite(model.skin_offset[i])):
+                wrist = o[i] + W[i][:, 0] * model.bone_length[i]
+                hand = np.linalg.norm(model.skin_offset[i] - np.array([model.bone_length[i], 0, 0]))
+                if np.linalg.norm(anchors[k] - wrist) > hand + 0.12:
+                    far[int(i)] = anchors[k]
+    fits = 0
+    order = sorted(LIMBS, key=lambda l: min(ratio[l[0]], ratio[l[1]]))
+    cut = max(params.cutoff, params.cutoff_start)
+    for a, c in order:
+        if fits >= max_fits:
+            break
+        W, o = model.frames(ang, rt)
+        joint, elbow = o[a], o[c]
+        # only the points the limb can reach matter to a fit with only the limb free
+        sub = np.flatnonzero(np.linalg.norm(pts - joint, axis=1) <= limb_reach(model, a, c, cut))
+        reach = model.bone_length[a] + model.section[c, 1]
+        near = np.linalg.norm(pts - joint, axis=1) < reach
+        free = near & (dist > params.cutoff)
+        near_c = np.linalg.norm(pts - elbow, axis=1) < model.section[c, 1]
+        free_c = near_c & (dist > params.cutoff)
+        unexplained = weight[free_c].sum() > unexplained_ratio * model.core_weight[c]
+        if min(ratio[a], ratio[c]) >= lost_ratio and c not in far and not unexplained:
+            continue
+        cands = []  # (part to turn, direction, straighten the child)
+        if c in far:  # try the seen hand first; keep it unless it explains clearly less
+            cands.append((a, far[c] - joint, True))
+        if weight[free_c].sum() > 0:  # the child alone, toward what nobody explains near it
+            cands.append((c, np.average(pts[free_c], axis=0, weights=weight[free_c]) - elbow, False))
+        if weight[free].sum() > 0:
+            cands.append((a, np.average(pts[free], axis=0, weights=weight[free]) - joint, True))
+        mine = near & ((part == a) | (part == c))
+        if mine.sum() >= 4:
+            q = pts[mine] - np.average(pts[mine], axis=0, weights=weight[mine])
+            ev = np.linalg.eigh((q * weight[mine, None]).T @ q)[1][:, -1]
+            ctr = np.average(pts[mine], axis=0, weights=weight[mine]) - joint
+            cands.append((a, ev if ev @ ctr >= 0 else -ev, True))
+        best = ((have[a] + have[c]) * (0.9 / gain if c in far else 1.0), ang, rt, info)
+        active = np.zeros(P, dtype=bool)
+        active[[a, c]] = True
+        for turn, d, straight in cands:
+            nd = np.linalg.norm(d)
+            if nd < 1e-6 or fits >= max_fits:
+                continue
+            fits += 1
+            delta = np.zeros((P, 3))
+            delta[turn] = _turn_towards(W[turn][:, 0], d / nd)
+            a2, r2 = apply_update(ang, rt, W, np.zeros(3), delta)
+            if straight:
+                a2[c] = model.rest_angle[c]
+            a2, r2, inf2 = fit_articulated(model, pts[sub], weight[sub], a2, r2, anchors, replace(params, n_iter=4), active=active, feet=feet, hull=hull, lines=lines)
+            h2 = inlier_weight(inf2["assign"], inf2["dist"], weight[sub], params.cutoff)
+            if h2[a] + h2[c] > gain * best[0]:
+                best = (h2[a] + h2[c], a2, r2, inf2)
+        if best[1] is not ang:
+            _, ang, rt, _ = best
+            W, o = model.frames(ang, rt)
+            part, dist, _ = assign(pts, W, o, model, params.torso_guard)
+            info = {"assign": part, "dist": dist}
+            have = inlier_weight(part, dist, weight, params.cutoff)
+            out[[a, c]] = 1
+    return ang, rt, info, out
+
+
+def hull_seeds(model: BodyModel, pts: np.ndarray, weight: np.ndarray, angles: np.ndarray, n_yaw: int = 8) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Whole-body starting poses from the hull alone: the head top at the top of the trunk (the
+    highest points near the hull's vertical axis), the torso upright as at frame 0 and turned
+    to ``n_yaw`` headings, the limbs as in ``angles``."""
+    c = np.average(pts[:, :2], axis=0, weights=weight)
+    near = np.linalg.norm(pts[:, :2] - c, axis=1) < 0.25
+    if near.sum() < 4:
+        return []
+    top = float(pts[near, 2].max())
+    cap = near & (pts[:, 2] > top - 0.1)
+    # the head's core reaches -a above the head-top joint (the top of the frame-0 head voxels)
+    root = np.r_[np.average(pts[cap, :2], axis=0, weights=weight[cap]), top + min(float(model.core[0, 0]), 0.0)]
+    R0 = kin.rotvec_to_matrix(model.rest_angle[0])
+    out = []
+    for k in range(n_yaw):
+        a = np.asarray(angles, dtype=np.float64).copy()
+        a[0] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(np.array([0.0, 0.0, 2 * np.pi * k / n_yaw])) @ R0)
+        a[1], a[6] = model.rest_angle[1], model.rest_angle[6]
+        out.append((a, root.copy()))
+    return out
+
+
+def body_lost(model: BodyModel, W: np.ndarray, o: np.ndarray, have: np.ndarray, hull: HullLookup | None, lost_ratio: float = 0.75) -> bool:
+    """Whether the body as a whole is lost: its cores explain less than ``lost_ratio`` of their
+    frame-0 weight, the head explains less than a third of its own, or the head, body or waist
+    centre line lies mostly outside the hull."""
+    if have.sum() < lost_ratio * model.core_weight.sum() or have[0] < model.core_weight[0] / 3:
+        return True
+    return hull is not None and bool(outside_share(model, W, o, hull)[[0, 1, 6]].max() > 0.5)
+
+
+def _body_score(model: BodyModel, ang: np.ndarray, rt: np.ndarray, info: dict, weight: np.ndarray, params: FitParams, hull: HullLookup | None) -> float:
+    """Weight the cores explain, less the frame-0 weight of the parts lying outside the hull."""
+    h = inlier_weight(info["assign"], info["dist"], weight, params.cutoff)
+    if hull is None:
+        return float(h.sum())
+    W, o = model.frames(ang, rt)
+    return float(h.sum() - (outside_share(model, W, o, hull) * model.core_weight).sum())
+
+
+def reseed_body(
+    model: BodyModel,
+    pts: np.ndarray,
+    weight: np.ndarray,
+    angles: np.ndarray,
+    root: np.ndarray,
+    info: dict,
+    anchors: np.ndarray | None,
+    params: FitParams = FitParams(),
+    feet: np.ndarray | None = None,
+    lost_ratio: float = 0.75,
+    n_yaw: int = 8,
+    gain: float = 1.1,
+    hull: HullLookup | None = None,
+    lines: np.ndarray | None = None,
+    skin: "Callable[[np.ndarray, np.ndarray], float] | None" = None,
+    seed_angles: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, dict, bool]:
+    """Re-seed the whole body when it is lost (:func:`body_lost`): candidates are the pose
+    turned about the vertical through the pelvis by ``n_yaw`` angles (a spin the fit did not
+    follow) and upright poses seeded from the hull (:func:`hull_seeds`, limbs from
+    ``seed_angles``, default ``angles``: pass the pose before the fit), each re-fitted; the
+    best (weight explained, less the parts outside the hull, plus ``skin(W, o)``: the share
+    of the skin anchors seen where the pose puts them, times a tenth of the frame-0 weight) is
+    kept when it scores ``gain`` times better. Returns angles, root, info and whether the body
+    was re-seeded."""
+    have = inlier_weight(info["assign"], info["dist"], weight, params.cutoff)
+    W, o = model.frames(angles, root)
+    if not body_lost(model, W, o, have, hull, lost_ratio):
+        return angles, root, info, False
+    pelvis = o[6] + W[6][:, 0] * model.bone_length[6]
+    cands = []
+    for k in range(1, n_yaw):
+        delta = np.zeros((P, 3))
+        delta[0] = np.array([0.0, 0.0, 2 * np.pi * k / n_yaw])
+        # turning the root about the pelvis: rotate about the head top, then shift back
+        Rz = kin.rotvec_to_matrix(delta[0])
+        a2, r2 = apply_update(angles, root, W, np.zeros(3), delta)
+        cands.append((a2, pelvis + Rz @ (root - pelvis)))
+    cands += hull_seeds(model, pts, weight, angles if seed_angles is None else seed_angles, n_yaw)
+    bonus = 0.1 * float(model.core_weight.sum())
+
+    def score(a_, r_, inf_):
+        sc = _body_score(model, a_, r_, inf_, weight, params, hull)
+        return sc if skin is None else sc + bonus * skin(*model.frames(a_, r_))
+
+    s0 = score(angles, root, info)
+    best = (s0 + (gain - 1.0) * abs(s0), angles, root, info)
+    for a2, r2 in cands:
+        a2, r2, inf2 = fit_articulated(model, pts, weight, a2, r2, None, replace(params, n_iter=4, inside_chain=True, inside_weight=params.reseed_inside_weight), feet=feet, hull=hull, lines=lines)
+        s2 = score(a2, r2, inf2)
+        if s2 > best[0]:
+            best = (s2, a2, r2, inf2)
+    if best[1] is angles:
+        return angles, root, info, False
+    return best[1], best[2], best[3], True
