@@ -13,8 +13,9 @@ import zarr
 from dancestream.engine import store as st
 from dancestream.engine.graph import parse_graph
 from dancestream.engine.lock import lock_path
-from dancestream.engine.registry import available, create, load
+from dancestream.engine.registry import available, create, load, register
 from dancestream.engine.runner import make_plan, run_graph
+from dancestream.engine.stage import FrameStage, Var
 from dancestream.errors import GraphError, StoreError
 from dancestream.take.ingest import ingest
 
@@ -107,6 +108,27 @@ def test_stage_reading_an_unwritten_group_is_refused(store):
     g = parse_graph({"stage": [{"plugin": "test.count"}]})
     with pytest.raises(GraphError, match="reads 'tmask/mask', which no earlier stage"):
         make_plan(store, g, write=False)
+
+
+class _AfterFold(FrameStage):
+    """A frame stage that reads the fold's output (not schedulable: frames run before folds)."""
+
+    name = "test.after_fold"
+    inputs = ("tcount/total",)
+
+    def outputs(self, ctx):
+        return {"tafter/x": Var((), "int64")}
+
+    def compute(self, static, inputs):
+        return {"tafter/x": inputs["tcount/total"]}
+
+
+def test_frame_stage_reading_a_fold_output_is_refused(store):
+    register("test.after_fold", _AfterFold)
+    g = parse_graph({"volume": {"voxel": 0.05}, "stage": [{"plugin": "test.bright"}, {"plugin": "test.count"}, {"plugin": "test.after_fold"}]})
+    with pytest.raises(GraphError, match="frame stage 'test.after_fold' reads 'tcount/total', written by the fold 'test.count'"):
+        make_plan(store, g, write=False)
+    assert "tafter" not in zarr.open_group(str(store), mode="r")
 
 
 def test_builtin_stages_load_through_entry_points():

@@ -110,6 +110,7 @@ def make_plan(store: Any, graph: Graph, recompute: Iterable[str] = (), write: bo
     producer: dict[str, tuple[str, str]] = {}  # group -> (stage, fingerprint)
     producer["frames"] = ("ingest", str(root.attrs.get("take_fingerprint")))
     plans, recreated_names = [], set()
+    fold_groups: set[str] = set()  # groups a fold writes (frame stages run before folds: may not read them)
     for stage in stages:
         outs = dict(stage.outputs(ctx))
         statics = dict(stage.static_outputs(ctx)) if isinstance(stage, FoldStage) else {}
@@ -120,6 +121,9 @@ def make_plan(store: Any, graph: Graph, recompute: Iterable[str] = (), write: bo
             g = _group(key)
             if g not in producer:
                 raise GraphError(f"stage {stage.name!r} reads {key!r}, which no earlier stage of the graph writes")
+            if isinstance(stage, FrameStage) and g in fold_groups:
+                raise GraphError(f"frame stage {stage.name!r} reads {key!r}, written by the fold {producer[g][0]!r}: "
+                                 "frame stages run before the folds; make it a fold stage or run it in a second graph")
             upstream.append(producer[g])
         fp = st.fingerprint(
             {"plugin": stage.name, "version": stage.version, "params": stage.params, "grid": ctx.grid.to_dict(), "upstream": sorted(set(upstream))}
@@ -130,6 +134,8 @@ def make_plan(store: Any, graph: Graph, recompute: Iterable[str] = (), write: bo
             if g in producer or g == "frames":
                 raise GraphError(f"stage {stage.name!r} writes group {g!r}, which {producer.get(g, ('ingest',))[0]} already writes")
             producer[g] = (stage.name, fp)
+            if isinstance(stage, FoldStage):
+                fold_groups.add(g)
         want = stage.name in recompute or any(u[0] in recreated_names for u in upstream)
         existing = [g for g in groups + static_groups if g in root]
         stale = [g for g in existing if root[g].attrs.get("fingerprint") != fp]
