@@ -10,23 +10,23 @@
 2. ``threshold`` absent: automatic, ``noise_factor`` times the image's median chroma distance
    (the backdrop's noise level, most pixels being backdrop), kept in
    ``[min_threshold, max_threshold]``.
-3. Clean-up: connected components under ``min_area`` pixels dropped, holes under ``hole_area``
-   filled.
-4. Outline refinement. JPEG 4:2:0 halves the chroma resolution, so the chroma edge is blurred
-   over ~2 pixels and a plain threshold gets either the recall or the IoU. Within ``band``
-   pixels of the outline each pixel's coverage is estimated as a mix of the nearby foreground
-   (mean of the sure interior in a ``window``) and the backdrop (the background image times the
-   local shadow/exposure factor measured on the sure backdrop nearby), from the full-resolution
-   luma and the chroma, each weighted by its contrast (chroma by ``chroma_weight``) and
-   discounted where the foreground is textured (``texture``); pixels with coverage above
-   ``coverage`` are foreground.
+3. The test runs at half resolution, on every other pixel (JPEG 4:2:0 stores the chroma at half
+   resolution anyway); clean-up there: connected components under ``min_area`` pixels dropped,
+   holes under ``hole_area`` filled (areas in full-resolution pixels).
+4. Outline refinement at full resolution. The pixels between two samples that disagree, and the
+   2x2 blocks of the samples at the outline, get a coverage: a mix of the nearby foreground (mean
+   of the foreground samples in a ``window`` of samples) and the backdrop (the background times
+   the local shadow/exposure factor of the backdrop samples beyond the outline), estimated from
+   the pixel's full-resolution luma and chroma, each weighted by its contrast (chroma by
+   ``chroma_weight``; ``texture`` > 0 discounts both where the foreground varies). The coverage
+   image (the samples' 0/1 elsewhere) is smoothed by a Gaussian of ``smooth`` pixels (the
+   estimates are noisy, the outline smooth); pixels above ``coverage`` are foreground.
 
-Everything is computed inside the bounding box of a coarse half-resolution chroma test, with
-integer arithmetic on the uint8 YCrCb planes where the test allows it. The steps on scattered
-pixels (the shadow test, only where the chroma differs and the luma is in range; the coverage of
-the uncertain outline pixels) run once for all cameras of a frame; the hole labelling runs only
-when the Euler number says there are holes. The result is the same as computing each step on
-the whole image, camera by camera.
+Speed: a chroma test on every fourth pixel gives each camera's region of interest (its box plus a
+margin); the half-resolution regions of all cameras of a frame are stacked into one image,
+separated by empty rows and columns wider than any filter's reach, and every image step runs once
+on that stack; the full-resolution work touches only the outline's pixels (gathered). A camera's
+result does not depend on the others (the same alone or with them).
 """
 from __future__ import annotations
 
@@ -44,18 +44,18 @@ DEFAULTS: dict[str, Any] = {
     "noise_factor": 9.0,
     "min_threshold": 6.0,
     "max_threshold": 20.0,
-    "shadow_min": 0.45,
+    "shadow_min": 0.38,
     "shadow_max": 1.12,
     "shadow_tolerance": 5.0,
     "luma_margin": 10.0,
     "min_area": 30,
     "hole_area": 30,
     "refine": True,
-    "band": 2,
     "window": 5,
     "chroma_weight": 3.0,
-    "texture": 100.0,
-    "coverage": 0.4,
+    "texture": 0.0,
+    "smooth": 0.6,
+    "coverage": 0.42,
 }
 
 
@@ -86,16 +86,6 @@ class Background:
             self._bounds[key] = (y_lo, y_hi, y_dark, y_bright, t_dark, t_bright)
         return self._bounds[key]
 
-    def packed(self, lo: float, hi: float, margin: float) -> np.ndarray:
-        """Per-pixel float32 rows ``(H*W, 8)``: cr, cb, ur, ub, lo * y, hi * y, y, 0 (what the
-        shadow test and the refinement read at scattered pixels: one gather per camera)."""
-        key = ("packed", lo, hi, margin)
-        if key not in self._bounds:
-            y_lo, y_hi = self.luma_bounds(lo, hi, margin)[:2]
-            cols = (self.cr, self.cb, self.ur, self.ub, y_lo, y_hi, self.y, np.zeros_like(self.y))
-            self._bounds[key] = np.ascontiguousarray(np.stack([c.reshape(-1) for c in cols], axis=1))
-        return self._bounds[key]
-
     @classmethod
     def from_rgb(cls, rgb: np.ndarray) -> "Background":
         ycc = to_ycc(rgb)
@@ -113,7 +103,7 @@ class SilhouetteStatic:
 
     backgrounds: list[Background]
     params: dict
-    halves: np.ndarray | None = None  # (C, H/2, W/2, 3) the backgrounds' halves, stacked
+    tables: dict = field(default_factory=dict, repr=False)  # stacked per-pixel tables (see _tables)
 
 
 def to_ycc(rgb: np.ndarray) -> np.ndarray:
@@ -147,76 +137,366 @@ def clean_mask(mask: np.ndarray, min_area: int, hole_area: int) -> np.ndarray:
     """Remove foreground specks smaller than ``min_area`` and fill holes smaller than ``hole_area``.
 
     Foreground is 8-connected, background 4-connected; background regions touching the array's
-    edge are never holes. The holes are labelled only when the Euler number says there are some.
+    edge are never holes (the holes: what a flood fill of the background from outside leaves).
+    Areas are counted over the few pixels concerned only (a count over the whole labelling, or
+    OpenCV's statistics, cost several times the labelling).
     """
     m8 = mask.astype(np.uint8)
-    n_fg = None
     if min_area > 0:
-        n, lab, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(m8, 8, cv2.CV_32S, cv2.CCL_GRANA)
-        small = stats[:, cv2.CC_STAT_AREA] < min_area
-        small[0] = False
-        if small.any():
-            m8 = _drop_labels(m8, lab, stats, np.flatnonzero(small), 0)
-        n_fg = n - 1 - int(small.sum())
-    if hole_area > 0 and (n_fg is None or n_fg != euler_number8(m8)):
-        n, lab, stats, _ = cv2.connectedComponentsWithStats(1 - m8, connectivity=4, ltype=cv2.CV_32S)
-        H, W = m8.shape
-        x, y, w, h = (stats[:, i] for i in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
-        fill = (stats[:, cv2.CC_STAT_AREA] < hole_area) & (x > 0) & (y > 0) & (x + w < W) & (y + h < H)
-        fill[0] = False
-        if fill.any():
-            m8 = _drop_labels(m8, lab, stats, np.flatnonzero(fill), 1)
+        n, lab = cv2.connectedComponentsWithAlgorithm(m8, 8, cv2.CV_32S, cv2.CCL_GRANA)
+        if n > 1:
+            small = np.bincount(lab[m8 > 0], minlength=n) < min_area
+            small[0] = False
+            if small.any():
+                m8 = _relabel(lab, np.where(small, 0, 1).astype(np.uint8))
+    if hole_area > 0:
+        out = cv2.copyMakeBorder(m8, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+        cv2.floodFill(out, None, (0, 0), 2, flags=4)
+        holes = out[1:-1, 1:-1] == 0
+        if holes.any():
+            h8 = holes.view(np.uint8)
+            n, lab = cv2.connectedComponentsWithAlgorithm(h8, 4, cv2.CV_32S, cv2.CCL_DEFAULT)
+            fill = np.bincount(lab[holes], minlength=n) < hole_area
+            fill[0] = False
+            if fill.any():
+                m8 = _relabel(lab, fill.astype(np.uint8)) | m8
     return m8.astype(bool)
 
 
-def _drop_labels(m8: np.ndarray, lab: np.ndarray, stats: np.ndarray, ids: np.ndarray, value: int) -> np.ndarray:
-    """``m8`` with the pixels of the components ``ids`` of ``lab`` set to ``value`` (a copy; a
-    few small components: each within its bounding box, else one lookup over the labels)."""
-    if len(ids) > 16:
-        sel = np.zeros(len(stats), bool)
-        sel[ids] = True
-        return np.where(sel[lab], np.uint8(value), m8)
-    m8 = m8.copy()
-    for i in ids:
-        x, y, w, h = (int(v) for v in stats[i, :4])
-        sub = m8[y: y + h, x: x + w]
-        sub[lab[y: y + h, x: x + w] == i] = value
-    return m8
+def _relabel(lab: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """``table[lab]`` as uint8, label 0 (the other class) mapped to 0; by an OpenCV lookup table
+    when there are at most 256 labels (numpy's gather is several times slower)."""
+    if len(table) <= 256:
+        t = np.zeros((1, 256), np.uint8)
+        t[0, : len(table)] = table
+        if table[0]:  # (label 0 = the other class: keep it as it was)
+            t[0, 0] = 0
+        return cv2.LUT(lab.astype(np.uint8), t)
+    out = table[lab]
+    out[lab == 0] = 0
+    return out
 
 
 def _square(r: int) -> np.ndarray:
     return np.ones((2 * r + 1, 2 * r + 1), np.uint8)
 
 
-def _coarse(image: np.ndarray, bg: Background) -> np.ndarray:
-    """Chroma distance at half resolution (every other pixel), float32.
-
-    The image is subsampled before the colour conversion (the conversion is per pixel, so this
-    equals converting the whole image and subsampling)."""
-    H, W = image.shape[:2]
-    h = to_ycc(cv2.resize(image, (W // 2, H // 2), interpolation=cv2.INTER_NEAREST))
-    _, dcr, dcb = cv2.split(cv2.absdiff(h, bg.half))
-    return cv2.magnitude(dcr.astype(np.float32), dcb.astype(np.float32))
+_SQUARES = (np.arange(256, dtype=np.float32) ** 2).reshape(1, 256)
+_SQUARES16 = (np.arange(256) ** 2).astype(np.uint16).reshape(1, 256)
+_CHROMA_SUM = np.array([[0.0, 1.0, 1.0]], np.float32)
+_NEUTRAL = np.array([0, 128, 128], np.uint8)  # YCrCb of black: the stacked image's padding
 
 
-def _roi(coarse: np.ndarray, shape: tuple[int, int], p: dict) -> tuple[slice, slice] | None:
-    """Bounding box (with a margin) of the coarse chroma test, or None if empty."""
-    hit = (coarse > p["min_threshold"]).view(np.uint8)
-    # ignore isolated noise: a coarse pixel counts when a neighbour also differs
-    hit = cv2.morphologyEx(hit, cv2.MORPH_OPEN, np.ones((2, 2), np.uint8))
-    x, y, w, h = cv2.boundingRect(hit)
-    if w == 0 or h == 0:
-        return None
-    m = 3 + p["band"] + p["window"]
-    H, W = shape
-    return slice(max(2 * y - m, 0), min(2 * (y + h) + m, H)), slice(max(2 * x - m, 0), min(2 * (x + w) + m, W))
+def _chroma_d2(ycc: np.ndarray, background_ycc: np.ndarray) -> np.ndarray:
+    """Squared (Cr, Cb) distance of two YCrCb images, float32 (exact integers)."""
+    return cv2.transform(cv2.LUT(cv2.absdiff(ycc, background_ycc), _SQUARES), _CHROMA_SUM)
+
+
+def _subsampled(images: np.ndarray, step: int) -> np.ndarray:
+    """Every ``step``-th pixel of each image ``(C, H, W, 3)`` -> ``(C, H/step, W/step, 3)``."""
+    C, H, W = images.shape[:3]
+    out = np.empty((C, H // step, W // step, 3), np.uint8)
+    for c in range(C):  # (cv2.resize: a strided numpy copy is several times slower)
+        cv2.resize(images[c], (W // step, H // step), dst=out[c], interpolation=cv2.INTER_NEAREST)
+    return out
+
+
+def coarse_distances(images: np.ndarray, halves: np.ndarray) -> np.ndarray:
+    """Half-resolution chroma distances ``(C, H/2, W/2)`` float32 of all cameras' images
+    ``(C, H, W, 3)``; ``halves`` the stacked :attr:`Background.half`."""
+    h = to_ycc(_subsampled(np.ascontiguousarray(images), 2).reshape(-1, images.shape[2] // 2, 3))
+    d = cv2.absdiff(h, halves.reshape(h.shape)).astype(np.float32)
+    return np.sqrt(d[..., 1] ** 2 + d[..., 2] ** 2).reshape(halves.shape[:3])
 
 
 def auto_threshold(coarse: np.ndarray, p: dict) -> float:
-    """``noise_factor`` x the median chroma distance (most pixels being backdrop: its noise)."""
-    q = coarse[::2, ::2].reshape(-1)
-    med = float(np.partition(q, len(q) // 2)[len(q) // 2])
-    return float(np.clip(p["noise_factor"] * med, p["min_threshold"], p["max_threshold"]))
+    """``noise_factor`` x the median chroma distance (most pixels being backdrop: its noise), of a
+    half-resolution distance image ``coarse`` (every other pixel of it)."""
+    q = np.asarray(coarse, np.float32)[::2, ::2]
+    return float(_auto_thresholds((q * q)[None], p)[0])
+
+
+def _auto_thresholds(d2: np.ndarray, p: dict) -> np.ndarray:
+    """:func:`auto_threshold` of each camera from squared quarter-resolution distances ``(C, h, w)``."""
+    q = d2.reshape(len(d2), -1)
+    med = np.sqrt(np.partition(q, q.shape[1] // 2, axis=1)[:, q.shape[1] // 2].astype(np.float32))
+    return np.clip(p["noise_factor"] * med, p["min_threshold"], p["max_threshold"])
+
+
+def _reach(p: dict) -> int:
+    """How far (half-resolution samples) the refinement's filters reach from a region's pixels."""
+    return max(p["window"] // 2, (_smooth_radius(p) + 1) // 2, 1) + 1
+
+
+def _rois(d2: np.ndarray, half_shape: tuple[int, int], p: dict) -> list[tuple[int, int, int, int] | None]:
+    """Per camera ``(r0, r1, c0, c1)`` at half resolution: the bounding box of the quarter-resolution
+    test ``d2`` (a pixel counts when one of its 8 neighbours differs too: isolated noise ignored),
+    plus a margin for thin parts between the samples and the refinement's reach; None if empty."""
+    C, h, w = d2.shape
+    hit = np.zeros((C, h + 1, w), np.uint8)  # (a zero row after each camera's)
+    hit[:, :h] = d2 > np.float32(p["min_threshold"]) ** 2
+    n = cv2.boxFilter(hit.reshape(-1, w), cv2.CV_8U, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    hit = (hit.reshape(-1, w) & (n > 1)).reshape(C, h + 1, w)[:, :h].astype(bool)
+    rows, cols = hit.any(axis=2), hit.any(axis=1)
+    m = _reach(p) + 2  # (+ the samples at every fourth pixel: thin parts between them)
+    hh, hw = half_shape
+    out = []
+    for r, c in zip(rows, cols):
+        if not r.any():
+            out.append(None)
+            continue
+        y0, y1 = int(r.argmax()), len(r) - int(r[::-1].argmax())
+        x0, x1 = int(c.argmax()), len(c) - int(c[::-1].argmax())
+        out.append((max(2 * y0 - m, 0), min(2 * y1 + m, hh), max(2 * x0 - m, 0), min(2 * x1 + m, hw)))
+    return out
+
+
+def _tables(backgrounds: list[Background], p: dict, cache: dict | None) -> dict:
+    """The backgrounds' per-pixel tables for parameters ``p``, stacked over cameras (cached in
+    ``cache``): YCrCb at half and quarter resolution ``half`` (C, h, w, 3), ``quarter``; at half
+    resolution the integer luma bounds ``dark`` and ``bright`` (C, h, w) uint8 and the float rows
+    ``packed_h`` (C*h*w, 8): cr, cb, ur, ub, lo * y, hi * y, y, 0; at full resolution ``ycc`` (C*H*W, 3)."""
+    key = ("tables", p["shadow_min"], p["shadow_max"], p["luma_margin"])
+    if cache is not None and key in cache:
+        return cache[key]
+    for bg in backgrounds:
+        if bg.ycc is None:  # a Background made by an older version
+            bg.ycc = np.ascontiguousarray(np.dstack([bg.y, bg.cr + 128.0, bg.cb + 128.0]).astype(np.uint8))
+            bg.y8 = np.ascontiguousarray(bg.ycc[..., 0])
+    H, W = backgrounds[0].y.shape
+    h, w = H // 2, W // 2
+    bounds = [bg.luma_bounds(*key[1:]) for bg in backgrounds]
+    half = lambda a: np.ascontiguousarray(a[: 2 * h: 2, : 2 * w: 2])  # noqa: E731  (as INTER_NEAREST)
+    # per sample, what the shadow test reads: cr, cb, ur, ub, lo * y, hi * y, y, 0
+    packed = [np.stack([half(a) for a in (bg.cr, bg.cb, bg.ur, bg.ub, b[0], b[1], bg.y, np.zeros_like(bg.y))],
+                       axis=-1).reshape(-1, 8) for bg, b in zip(backgrounds, bounds)]
+    halves = np.stack([bg.half for bg in backgrounds])
+    t = {"half": halves,
+         "quarter": np.ascontiguousarray(halves[:, : h // 2 * 2: 2, : w // 2 * 2: 2]),
+         "dark": np.stack([half(b[4]) for b in bounds]), "bright": np.stack([half(b[5]) for b in bounds]),
+         # integer luma bounds of a shadow: Y > lo * y iff Y > floor(lo * y), Y < hi * y iff Y < ceil(hi * y)
+         "shadow_lo": np.stack([half(np.clip(np.floor(b[0]), 0, 255).astype(np.uint8)) for b in bounds]),
+         "shadow_hi": np.stack([half(np.clip(np.ceil(b[1]), 0, 255).astype(np.uint8)) for b in bounds]),
+         "packed_h": np.concatenate(packed), "ycc": np.stack([bg.ycc for bg in backgrounds]).reshape(-1, 3)}
+    if cache is not None:
+        cache[key] = t
+    return t
+
+
+@dataclass
+class _Stack:
+    """The cameras' half-resolution regions of interest stacked into one image (module docstring)."""
+
+    cams: list[int]  # camera of each region
+    boxes: list[tuple[int, int, int, int]]  # (r0, r1, c0, c1) at half resolution in its image
+    top: list[int]  # first row of each region in the stack
+    gap: int  # empty rows/columns around each region
+    shape: tuple[int, int]  # (rows, cols) of the stack
+    row_cam: np.ndarray  # (rows,) int: the row's camera (-1 in gaps)
+    row_img: np.ndarray  # (rows,) int: the row's row in its image (half resolution)
+    col_off: np.ndarray  # (rows,) int: image column minus stack column
+    inside: np.ndarray  # (rows, cols) uint8: 1 in the regions, 0 in the gaps
+
+
+def _stack(rois: list, gap: int) -> _Stack | None:
+    cams = [c for c, r in enumerate(rois) if r is not None]
+    if not cams:
+        return None
+    boxes = [rois[c] for c in cams]
+    g = gap
+    width = max(b[3] - b[2] for b in boxes) + 2 * g
+    top, r = [], g
+    for b in boxes:
+        top.append(r)
+        r += b[1] - b[0] + g
+    row_cam = np.full(r, -1, np.int64)
+    row_img = np.zeros(r, np.int64)
+    col_off = np.zeros(r, np.int64)
+    inside = np.zeros((r, width), np.uint8)
+    for c, b, t in zip(cams, boxes, top):
+        n = b[1] - b[0]
+        row_cam[t: t + n] = c
+        row_img[t: t + n] = np.arange(b[0], b[1])
+        col_off[t: t + n] = b[2] - g
+        inside[t: t + n, g: g + b[3] - b[2]] = 1
+    return _Stack(cams, boxes, top, g, (r, width), row_cam, row_img, col_off, inside)
+
+
+def _paste(st: _Stack, arrays, fill) -> np.ndarray:
+    """The cameras' half-resolution arrays (each ``(h, w, ...)``) cut to their regions, stacked."""
+    a0 = arrays[st.cams[0]]
+    out = np.empty(st.shape + a0.shape[2:], a0.dtype)
+    if np.ndim(fill):  # a pixel value: fill row by row (numpy broadcasts a short vector slowly)
+        out.reshape(st.shape[0], -1)[:] = np.tile(np.asarray(fill, a0.dtype), st.shape[1])
+    else:
+        out[...] = fill
+    for c, (r0, r1, c0, c1), t in zip(st.cams, st.boxes, st.top):
+        out[t: t + r1 - r0, st.gap: st.gap + c1 - c0] = arrays[c][r0:r1, c0:c1]
+    return out
+
+
+def _nonzero_rc(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns (int64, raster order) of the nonzero pixels of a 2-d uint8 array."""
+    pts = cv2.findNonZero(a)
+    if pts is None:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    pts = pts.reshape(-1, 2).astype(np.int64)
+    return pts[:, 1], pts[:, 0]
+
+
+def _shadow(px: np.ndarray, bgp: np.ndarray, p: dict) -> np.ndarray:
+    """Which pixels (YCrCb rows ``px``, background rows ``bgp`` of ``packed_h``, :func:`_tables`) are
+    the backdrop in shadow or under another exposure: chroma on the backdrop's line through grey,
+    scaled like the luma."""
+    lo, hi = p["shadow_min"], p["shadow_max"]
+    px = px.astype(np.float32)
+    Yc, cr, cb = px[:, 0], px[:, 1] - 128.0, px[:, 2] - 128.0
+    br, bb = bgp[:, 0], bgp[:, 1]
+    s_c = cr * bgp[:, 2] + cb * bgp[:, 3]
+    k_ = np.clip(s_c, lo, hi)
+    er, eb = cr - k_ * br, cb - k_ * bb
+    return (Yc > bgp[:, 4]) & (Yc < bgp[:, 5]) & (s_c > lo - 0.1) & ((er * er + eb * eb) < p["shadow_tolerance"] ** 2)
+
+
+def _smooth_radius(p: dict) -> int:
+    """Radius of the smoothing kernel (1.5 sigma: the weights beyond are below 1/50 of the centre's)."""
+    return max(int(np.ceil(1.5 * p["smooth"])), 1)
+
+
+def _masks(images: np.ndarray, backgrounds: list[Background], p: dict, cache: dict | None = None) -> np.ndarray:
+    """Silhouettes ``(C, H, W)`` bool of one frame's images ``(C, H, W, 3)``: the test at half
+    resolution on the stacked regions of interest, the outline re-decided at full resolution."""
+    C, H, W = images.shape[:3]
+    out = np.zeros((C, H, W), bool)
+    tab = _tables(backgrounds, p, cache)
+    if H % 4 == 0:  # every fourth row of the cameras' rows stacked is every fourth of each camera's
+        q = to_ycc(cv2.resize(images.reshape(C * H, W, 3), (W // 4, C * H // 4), interpolation=cv2.INTER_NEAREST))
+    else:
+        q = to_ycc(_subsampled(images, 4).reshape(-1, W // 4, 3))
+    dq = _chroma_d2(q, tab["quarter"].reshape(q.shape)).reshape(tab["quarter"].shape[:3])
+    st = _stack(_rois(dq, (H // 2, W // 2), p), _reach(p))
+    if st is None:
+        return out
+    if p["threshold"] is None:
+        t = _auto_thresholds(dq, p)
+    else:
+        t = np.full(C, float(p["threshold"]))
+    # squared chroma distance (exact integers) above t^2 (float32 t * t; gap rows: never)
+    t2 = np.append(np.floor(np.float32(t) * np.float32(t)), np.inf).astype(np.float32)
+    half = np.zeros(st.shape + (3,), np.uint8)
+    for c, (r0, r1, c0, c1), t0 in zip(st.cams, st.boxes, st.top):
+        half[t0: t0 + r1 - r0, st.gap: st.gap + c1 - c0] = cv2.resize(
+            images[c, 2 * r0: 2 * r1, 2 * c0: 2 * c1], (c1 - c0, r1 - r0), interpolation=cv2.INTER_NEAREST)
+    ycc = to_ycc(half)
+    bgc = _paste(st, tab["half"], _NEUTRAL)
+    differs = _chroma_d2(ycc, bgc) > t2[st.row_cam][:, None]
+    # luma: far brighter or darker than any lit or shadowed backdrop (integer thresholds)
+    Y8 = cv2.extractChannel(ycc, 0)
+    luma = (Y8 > _paste(st, tab["bright"], 255)) | (Y8 < _paste(st, tab["dark"], 0))
+    m = differs | luma
+    # the shadow test where it can pass: chroma differs, luma within the shadow / exposure range
+    maybe = differs > luma
+    maybe &= (Y8 > _paste(st, tab["shadow_lo"], 255)) & (Y8 < _paste(st, tab["shadow_hi"], 0))
+    rr, cc = _nonzero_rc(maybe.view(np.uint8))
+    hh, hw = H // 2, W // 2
+    if len(rr):
+        g = (st.row_cam[rr] * hh + st.row_img[rr]) * hw + cc + st.col_off[rr]
+        sh = _shadow(ycc[rr, cc], np.take(tab["packed_h"], g, axis=0), p)
+        m[rr[sh], cc[sh]] = False
+    m8 = clean_mask(m.view(np.uint8), -(-p["min_area"] // 4), -(-p["hole_area"] // 4)).view(np.uint8)
+    full = cv2.resize(m8, (2 * m8.shape[1], 2 * m8.shape[0]), interpolation=cv2.INTER_NEAREST)
+    if p["refine"]:
+        _refine(full, m8, ycc, Y8, cv2.extractChannel(bgc, 0), images, st, tab, p)
+    o8 = out.view(np.uint8)  # (0/1 into the bool array's bytes: a plain copy)
+    for c, (r0, r1, c0, c1), t0 in zip(st.cams, st.boxes, st.top):
+        o8[c, 2 * r0: 2 * r1, 2 * c0: 2 * c1] = full[2 * t0: 2 * (t0 + r1 - r0), 2 * st.gap: 2 * (st.gap + c1 - c0)]
+    return out
+
+
+def _between(m8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Full-resolution rows and columns of the pixels near the outline of the half-resolution mask
+    ``m8``: the 2x2 blocks of the samples with a 4-neighbour that differs, and the pixels inside
+    2x2 sample blocks that disagree."""
+    dh = cv2.bitwise_xor(m8[:, :-1], m8[:, 1:])  # between (i, j) and (i, j+1)
+    dv = cv2.bitwise_xor(m8[:-1], m8[1:])  # between (i, j) and (i+1, j)
+    dd = np.zeros_like(m8)
+    dd[:-1, :-1] = dh[:-1] | dh[1:] | dv[:, :-1] | dv[:, 1:]  # inside the 2x2 block at (i, j)
+    ds = np.zeros_like(m8)
+    ds[:, :-1] |= dh
+    ds[:, 1:] |= dh
+    ds[:-1] |= dv
+    ds[1:] |= dv
+    r, c = _nonzero_rc(ds)
+    R = ((2 * r)[:, None] + np.array([0, 0, 1, 1])).reshape(-1)
+    C = ((2 * c)[:, None] + np.array([0, 1, 0, 1])).reshape(-1)
+    r2, c2 = _nonzero_rc(cv2.subtract(dd, ds))  # (blocks not already taken)
+    return np.concatenate([R, 2 * r2 + 1]), np.concatenate([C, 2 * c2 + 1])
+
+
+def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, bgY: np.ndarray,
+            images: np.ndarray, st: _Stack, tab: dict, p: dict) -> None:
+    """Re-decide, in ``full`` (the 0/1 full-resolution stack), the pixels near the outline of the
+    half-resolution mask ``m8`` (:func:`_between`) from their estimated coverage (module
+    docstring): the foreground from the samples of ``m8`` in a ``window`` of samples, the
+    backdrop's shadow / exposure factor from the samples beyond the outline's neighbours."""
+    R, Cc = _between(m8)
+    keep = st.inside[R // 2, Cc // 2] > 0  # (not the gaps: a region may touch its image's edge)
+    R, Cc = R[keep], Cc[keep]
+    if not len(R):
+        return
+    w = p["window"]
+    hr = R // 2
+    hidx = hr * m8.shape[1] + Cc // 2
+    sbg = cv2.bitwise_and(1 - cv2.dilate(m8, _square(1)), st.inside)
+    fg = cv2.bitwise_and(ycc, ycc, mask=m8)
+
+    def box(a):  # window sums (exact integers: w^2 * 255 < 2^16 for w <= 15) at the samples hidx
+        s = cv2.boxFilter(a, cv2.CV_16U if w <= 15 else cv2.CV_32F, (w, w), normalize=False,
+                          borderType=cv2.BORDER_CONSTANT)
+        return np.take(s.reshape(-1, a.shape[-1]), hidx, axis=0).astype(np.float32)
+
+    # one box filter for the foreground samples' Y, Cr, Cb sums and count, and the backdrop samples'
+    # count and sums of luma and background luma
+    F = box(cv2.merge([fg, m8, sbg, Y8 * sbg, bgY * sbg]))
+    Nb = F[:, 4:]
+    ok = F[:, 3] > 0.5
+    mean = F[:, :3] / np.maximum(F[:, 3:4], 1.0)
+    if p["texture"] > 0:  # the foreground's variance (squares as 16 bits summed in 32-bit integers)
+        S2 = cv2.boxFilter(cv2.LUT(fg, _SQUARES16), cv2.CV_32S, (w, w), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        var = np.maximum(np.take(S2.reshape(-1, 3), hidx, axis=0) / np.maximum(F[:, 3:4], 1.0) - mean * mean, 0)
+        t_y, t_c = 1.0 + var[:, 0] / p["texture"], 1.0 + (var[:, 1] + var[:, 2]) / p["texture"]
+    else:
+        t_y = t_c = 1.0
+    # the backdrop here: the background times the shadow / exposure factor of the sure backdrop nearby
+    s = np.clip(np.where(Nb[:, 0] > 0.5, (Nb[:, 1] + 0.5) / (Nb[:, 2] + 0.5), 1.0), 0.3, 1.3)
+    H, W = images.shape[1:3]
+    g = (st.row_cam[hr] * H + 2 * st.row_img[hr] + R % 2) * W + Cc + 2 * st.col_off[hr]
+    px = to_ycc(np.take(images.reshape(-1, 3), g, axis=0)[None]).reshape(-1, 3).astype(np.float32)  # (one row)
+    bgp = np.take(tab["ycc"], g, axis=0).astype(np.float32)
+    yf, crf, cbf = mean[:, 0], mean[:, 1] - 128.0, mean[:, 2] - 128.0
+    yp, crp, cbp = px[:, 0], px[:, 1] - 128.0, px[:, 2] - 128.0
+    ybe, bre, bbe = s * bgp[:, 0], s * (bgp[:, 1] - 128.0), s * (bgp[:, 2] - 128.0)
+    dy = yf - ybe
+    a_y = (yp - ybe) / np.where(np.abs(dy) > 1e-3, dy, 1e-3)
+    ecr, ecb = crf - bre, cbf - bbe
+    n2 = np.maximum(ecr * ecr + ecb * ecb, 1e-3)
+    a_c = ((crp - bre) * ecr + (cbp - bbe) * ecb) / n2
+    w_y = dy * dy / t_y
+    w_c = p["chroma_weight"] * n2 / t_c
+    alpha = (w_y * a_y + w_c * a_c) / np.maximum(w_y + w_c, 1e-3)
+    fidx = (R * full.shape[1] + Cc)[ok]
+    alpha = alpha[ok]
+    if p["smooth"] > 0:  # the coverage image (0..255), smoothed by a Gaussian at these pixels only
+        a = full * np.uint8(255)
+        a.reshape(-1)[fidx] = np.clip(alpha * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        r = _smooth_radius(p)
+        k = cv2.getGaussianKernel(2 * r + 1, p["smooth"], cv2.CV_32F).reshape(-1) / np.float32(np.sqrt(255.0))
+        a = a.reshape(-1)
+        alpha = np.zeros(len(fidx), np.float32)
+        for i in range(-r, r + 1):  # (the stack's gaps are wider than r: no wrapping)
+            for j in range(-r, r + 1):
+                alpha += k[i + r] * k[j + r] * np.take(a, fidx + (i * full.shape[1] + j))
+    full.reshape(-1)[fidx] = alpha > p["coverage"]
 
 
 def chroma_mask(image: np.ndarray, background: Background, coarse: np.ndarray | None = None,
@@ -237,194 +517,15 @@ def chroma_mask(image: np.ndarray, background: Background, coarse: np.ndarray | 
     -------
     (H, W) bool
     """
-    return _masks([image], [background], [coarse], {**DEFAULTS, **params})[0]
-
-
-def _nonzero_rc(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rows and columns (int64, raster order) of the nonzero pixels of a 2-d uint8 array."""
-    pts = cv2.findNonZero(a)
-    if pts is None:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    pts = pts.reshape(-1, 2).astype(np.int64)
-    return pts[:, 1], pts[:, 0]
-
-
-def _split(a: np.ndarray, counts: list[int]) -> list[np.ndarray]:
-    return np.split(a, np.cumsum(counts)[:-1]) if len(counts) > 1 else [a]
-
-
-def _masks(images, backgrounds: list[Background], coarse: list, p: dict) -> list[np.ndarray]:
-    """Silhouettes of several cameras' images; the steps on scattered pixels (the shadow test,
-    the refinement's coverage) run once for all cameras, the image steps camera by camera."""
-    lo, hi = p["shadow_min"], p["shadow_max"]
-    outs, cams = [], []
-    for c, (image, bg) in enumerate(zip(images, backgrounds)):
-        image = np.ascontiguousarray(image)
-        H, W = image.shape[:2]
-        outs.append(np.zeros((H, W), dtype=bool))
-        if bg.ycc is None:  # a Background made by an older version
-            bg.ycc = np.ascontiguousarray(np.dstack([bg.y, bg.cr + 128.0, bg.cb + 128.0]).astype(np.uint8))
-            bg.y8 = np.ascontiguousarray(bg.ycc[..., 0])
-        co = _coarse(image, bg) if coarse[c] is None else coarse[c]
-        roi = _roi(co, (H, W), p)
-        if roi is None:
-            continue
-        rs, cs = roi
-        ycc = to_ycc(np.ascontiguousarray(image[rs, cs]))  # the region only (per-pixel conversion)
-        t = auto_threshold(co, p) if p["threshold"] is None else float(p["threshold"])
-        # differs: squared chroma distance (exact integers) above t^2 (compared in float32, as t * t)
-        d = cv2.absdiff(ycc, np.ascontiguousarray(bg.ycc[rs, cs]))
-        d2 = cv2.transform(cv2.LUT(d, _SQUARES), _CHROMA_SUM)
-        differs = cv2.compare(d2, float(np.floor(np.float32(t * t))), cv2.CMP_GT)
-        # luma: far brighter or darker than any lit or shadowed backdrop (integer thresholds)
-        t_dark, t_bright = bg.luma_bounds(lo, hi, p["luma_margin"])[4:]
-        Y8 = cv2.extractChannel(ycc, 0)
-        luma = cv2.bitwise_or(cv2.compare(Y8, np.ascontiguousarray(t_bright[rs, cs]), cv2.CMP_GT),
-                              cv2.compare(Y8, np.ascontiguousarray(t_dark[rs, cs]), cv2.CMP_LT))
-        rr, cc = _nonzero_rc(cv2.subtract(differs, luma))  # (0/255 masks: differs and not luma)
-        cand = rr * (cs.stop - cs.start) + cc
-        g = (rr + rs.start) * W + (cc + cs.start)  # flat index in the full image
-        cams.append(dict(c=c, rs=rs, cs=cs, ycc=ycc, Y8=Y8, m8=cv2.bitwise_or(differs, luma), cand=cand,
-                         px=np.take(ycc.reshape(-1, 3), cand, axis=0),
-                         bgp=np.take(bg.packed(lo, hi, p["luma_margin"]), g, axis=0)))
-    if not cams:
-        return outs
-    # shadow (only where it matters: chroma differs, luma within range), all cameras at once:
-    # chroma on the backdrop's line through grey, scaled like the luma
-    px = np.concatenate([k["px"] for k in cams]).astype(np.float32)
-    bgp = np.concatenate([k["bgp"] for k in cams])
-    Yc, cr, cb = px[:, 0], px[:, 1] - 128.0, px[:, 2] - 128.0
-    br, bb = bgp[:, 0], bgp[:, 1]
-    s_c = cr * bgp[:, 2] + cb * bgp[:, 3]
-    k_ = np.clip(s_c, lo, hi)
-    er, eb = cr - k_ * br, cb - k_ * bb
-    shadow = (Yc > bgp[:, 4]) & (Yc < bgp[:, 5]) & (s_c > lo - 0.1) & ((er * er + eb * eb) < p["shadow_tolerance"] ** 2)
-    for k, sh in zip(cams, _split(shadow, [len(k["cand"]) for k in cams])):
-        k["m8"].reshape(-1)[k["cand"][sh]] = 0
-        k["m"] = k["m8"] > 0
-    if p["refine"] and p["band"] > 0:
-        _refine_all(cams, backgrounds, p)
-    for k in cams:
-        # clean-up inside the mask's bounding box plus one pixel: components are the same, and a
-        # backdrop region touching that box's edge touches the region's edge or the outside
-        m = k["m"]
-        x, y, w, h = cv2.boundingRect(m.view(np.uint8))
-        if w == 0:
-            continue
-        hh, ww = m.shape
-        br_, bc_ = slice(max(y - 1, 0), min(y + h + 1, hh)), slice(max(x - 1, 0), min(x + w + 1, ww))
-        outs[k["c"]][k["rs"], k["cs"]][br_, bc_] = clean_mask(m[br_, bc_], p["min_area"], p["hole_area"])
-    return outs
-
-
-_SQUARES = (np.arange(256, dtype=np.float32) ** 2).reshape(1, 256)
-_CHROMA_SUM = np.array([[0.0, 1.0, 1.0]], np.float32)
-_SQUARES16 = (np.arange(256) ** 2).astype(np.uint16).reshape(1, 256)
-
-
-def _refine_all(cams: list[dict], backgrounds: list[Background], p: dict) -> None:
-    """Re-decide the pixels near the outline from the estimated coverage (module docstring), for
-    the cameras' regions ``cams`` (``m``, ``ycc``, ``Y8``, ``rs``, ``cs``; ``m`` is replaced).
-
-    Window sums come from box filters over each region (contiguous arrays: OpenCV copies strided
-    views slowly), the coverage from their values at the uncertain pixels, all cameras at once."""
-    band, w = p["band"], p["window"]
-    k_ = (w, w)
-
-    def box(a, idx, sq=False):  # window sums (exact integers) at the pixels idx
-        if sq and w <= 15:  # up to w^2 * 255^2 < 2^24: squares as 16 bits summed in 32-bit integers
-            # (exact, as the float32 sums of sqrBoxFilter at these sizes, and faster)
-            s = cv2.boxFilter(cv2.LUT(a, _SQUARES16), cv2.CV_32S, k_, normalize=False, borderType=cv2.BORDER_CONSTANT)
-        elif sq:
-            s = cv2.sqrBoxFilter(a, cv2.CV_32F, k_, normalize=False, borderType=cv2.BORDER_CONSTANT)
-        else:  # up to w^2 * 255: 16 bits (faster) while w <= 15
-            s = cv2.boxFilter(a, cv2.CV_16U if w <= 15 else cv2.CV_32F, k_, normalize=False,
-                              borderType=cv2.BORDER_CONSTANT)
-        return np.take(s.reshape(-1, a.shape[-1]), idx, axis=0)
-
-    parts = []
-    for k in cams:
-        m8 = k["m"].view(np.uint8)
-        sure_fg = cv2.erode(m8, _square(1))
-        near = cv2.dilate(m8, _square(band - 1)) if band > 1 else m8
-        unsure8 = cv2.subtract(near, sure_fg)  # 0/1
-        x, y, bw, bh = cv2.boundingRect(unsure8)
-        k["unsure"] = np.zeros(0, np.int64)
-        if bw == 0:
-            continue
-        # window sums over the band's bounding box plus half a window only (the windows outside
-        # it are clipped at the region's edge exactly as they would be without the crop)
-        h = w // 2
-        hh, ww = m8.shape
-        r_, c_ = slice(max(y - h, 0), min(y + bh + h, hh)), slice(max(x - h, 0), min(x + bw + h, ww))
-        cw = c_.stop - c_.start
-        ur, uc = _nonzero_rc(unsure8[r_, c_])
-        unsure = ur * cw + uc
-        k["unsure"] = (ur + r_.start) * ww + (uc + c_.start)  # in the region
-        bg = backgrounds[k["c"]]
-        rs, cs = k["rs"], k["cs"]
-        crop = lambda a: np.ascontiguousarray(a[r_, c_])  # noqa: E731  (OpenCV copies views slowly)
-        sfg = crop(sure_fg)
-        sbg = 1 - crop(cv2.dilate(m8, _square(band)))
-        ycc = crop(k["ycc"])
-        fg = cv2.bitwise_and(ycc, ycc, mask=sfg)
-        yb8 = np.ascontiguousarray(bg.y8[rs.start + r_.start: rs.start + r_.stop, cs.start + c_.start: cs.start + c_.stop])
-        cnt = cv2.merge([sfg, sbg, crop(k["Y8"]) * sbg, yb8 * sbg])  # (sbg is 0/1)
-        g = (ur + rs.start + r_.start) * bg.y.shape[1] + (uc + cs.start + c_.start)  # flat index in the full image
-        parts.append((k, box(fg, unsure), box(fg, unsure, True), box(cnt, unsure),
-                      np.take(ycc.reshape(-1, 3), unsure, axis=0),
-                      np.take(bg.packed(p["shadow_min"], p["shadow_max"], p["luma_margin"]), g, axis=0)))
-    if not parts:
-        return
-    S1, S2, N, px, bgp = (np.concatenate([q[i] for q in parts]) for i in range(1, 6))
-    S1, S2, N = S1.astype(np.float32), S2.astype(np.float32), N.astype(np.float32)  # (exact integers)
-    nf = N[:, 0]
-    ok = nf > 0.5
-    nfi = 1.0 / np.maximum(nf, 1e-3)
-    mean = S1 * nfi[:, None]
-    var = np.maximum(S2 * nfi[:, None] - mean * mean, 0)
-    yf, crf, cbf = mean[:, 0], mean[:, 1] - 128.0, mean[:, 2] - 128.0
-    vy, vc = var[:, 0], var[:, 1] + var[:, 2]
-    s = np.where(N[:, 1] > 0.5, (N[:, 2] + 0.5) / (N[:, 3] + 0.5), 1.0)
-    s = np.clip(s, 0.3, 1.3)
-    px = px.astype(np.float32)
-    yp, crp, cbp = px[:, 0], px[:, 1] - 128.0, px[:, 2] - 128.0
-    ybe, bre, bbe = s * bgp[:, 6], s * bgp[:, 0], s * bgp[:, 1]
-    dy = yf - ybe
-    a_y = (yp - ybe) / np.where(np.abs(dy) > 1e-3, dy, 1e-3)
-    ecr, ecb = crf - bre, cbf - bbe
-    n2 = np.maximum(ecr * ecr + ecb * ecb, 1e-3)
-    a_c = ((crp - bre) * ecr + (cbp - bbe) * ecb) / n2
-    w_y = dy * dy / (1.0 + vy / p["texture"])
-    w_c = p["chroma_weight"] * n2 / (1.0 + vc / p["texture"])
-    alpha = (w_y * a_y + w_c * a_c) / np.maximum(w_y + w_c, 1e-3)
-    fgd = alpha > p["coverage"]
-    counts = [len(q[0]["unsure"]) for q in parts]
-    for q, o, f in zip(parts, _split(ok, counts), _split(fgd, counts)):
-        k = q[0]
-        out = k["m"].copy()
-        out.reshape(-1)[k["unsure"][o]] = f[o]
-        k["m"] = out
-
-
-def coarse_distances(images: np.ndarray, halves: np.ndarray) -> np.ndarray:
-    """Half-resolution chroma distances ``(C, H/2, W/2)`` of all cameras (as :func:`_coarse`,
-    one colour conversion for all); ``halves`` the stacked :attr:`Background.half`."""
-    C, H, W = images.shape[:3]
-    h = np.empty((C, H // 2, W // 2, 3), np.uint8)
-    for c in range(C):  # (cv2.resize: a strided numpy copy is several times slower)
-        cv2.resize(images[c], (W // 2, H // 2), dst=h[c], interpolation=cv2.INTER_NEAREST)
-    h = to_ycc(h.reshape(C * (H // 2), W // 2, 3))
-    _, dcr, dcb = cv2.split(cv2.absdiff(h, halves.reshape(h.shape)))
-    return cv2.magnitude(dcr.astype(np.float32), dcb.astype(np.float32)).reshape(C, H // 2, W // 2)
+    images = np.ascontiguousarray(image)[None]
+    return _masks(images, [background], {**DEFAULTS, **params}, background._bounds)[0]
 
 
 def silhouettes(images: np.ndarray, static: SilhouetteStatic) -> np.ndarray:
     """Silhouettes ``(C, H, W)`` bool of one frame's images ``(C, H, W, 3)``."""
-    if getattr(static, "halves", None) is None:
-        static.halves = np.stack([b.half for b in static.backgrounds])
-    coarse = coarse_distances(np.ascontiguousarray(images), static.halves)
-    return np.stack(_masks(images, static.backgrounds, coarse, {**DEFAULTS, **static.params}))
+    if not hasattr(static, "tables"):  # a SilhouetteStatic made by an older version
+        static.tables = {}
+    return _masks(np.ascontiguousarray(images), static.backgrounds, {**DEFAULTS, **static.params}, static.tables)
 
 
 def check_params(params: dict[str, Any]) -> dict[str, Any]:
@@ -434,7 +535,7 @@ def check_params(params: dict[str, Any]) -> dict[str, Any]:
         raise GraphError(f"silhouette.chroma: unknown parameter(s) {sorted(bad)}; known: {sorted(DEFAULTS)}")
     p = {**DEFAULTS, **params}
     for k in ("noise_factor", "min_threshold", "max_threshold", "shadow_min", "shadow_max", "shadow_tolerance",
-              "luma_margin", "chroma_weight", "texture", "coverage"):
+              "luma_margin", "chroma_weight", "texture", "smooth", "coverage"):
         v = p[k]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1000:
             raise GraphError(f"silhouette.chroma: {k} must be a non-negative number, got {v!r}")
@@ -442,7 +543,7 @@ def check_params(params: dict[str, Any]) -> dict[str, Any]:
     t = p["threshold"]
     if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 < t < 255):
         raise GraphError(f"silhouette.chroma: threshold must be a number in (0, 255) or absent (automatic), got {t!r}")
-    for k in ("min_area", "hole_area", "band", "window"):
+    for k in ("min_area", "hole_area", "window"):
         v = p[k]
         if isinstance(v, bool) or not isinstance(v, int) or v < 0:
             raise GraphError(f"silhouette.chroma: {k} must be a non-negative integer, got {v!r}")
@@ -465,7 +566,7 @@ class ChromaSilhouette(FrameStage):
 
     name = "silhouette.chroma"
     inputs = ("frames/image",)
-    version = "1"
+    version = "2"  # 2: half-resolution test, smoothed coverage (outputs differ from 1)
 
     def __init__(self, **params: Any) -> None:
         super().__init__(**check_params(params))
@@ -477,9 +578,9 @@ class ChromaSilhouette(FrameStage):
     def setup(self, ctx: Context) -> SilhouetteStatic:
         p = self.params
         bgs = [Background.from_rgb(b) for b in ctx.background]
-        for b in bgs:  # the per-pixel tables of these parameters, computed once
-            b.packed(p["shadow_min"], p["shadow_max"], p["luma_margin"])
-        return SilhouetteStatic(bgs, dict(p), np.stack([b.half for b in bgs]))
+        static = SilhouetteStatic(bgs, dict(p))
+        _tables(bgs, {**DEFAULTS, **p}, static.tables)  # the per-pixel tables, computed once
+        return static
 
     def compute(self, static: SilhouetteStatic, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return {"silhouettes/mask": silhouettes(np.asarray(inputs["frames/image"]), static)}
