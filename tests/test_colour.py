@@ -177,12 +177,16 @@ def test_no_backdrop_colour_on_synthetic_takes(tmp_path_factory, seed, kimono):
         assert greenish_share(rgb0, surf0) > greenish_share(rgb, surf)
 
 
-def test_depth_slack_is_a_2x2_splatted_zbuffer():
+@pytest.mark.parametrize("spread", ["image", "cluster", "none"])
+def test_depth_slack_is_a_2x2_splatted_zbuffer(spread):
+    # the z-buffer covers only the box of the projections: a cluster gives a small box
     from dancestream.stages.colour import depth_slack
 
     rng = np.random.default_rng(0)
     H, W = 24, 32
-    u, v = rng.uniform(-2, W + 1, 3000), rng.uniform(-2, H + 1, 3000)
+    lo, hi = {"image": ((-2, -2), (W + 1, H + 1)), "cluster": ((11.5, 4.2), (15.1, 8.7)),
+              "none": ((W + 1, 0), (W + 3, H))}[spread]
+    u, v = rng.uniform(lo[0], hi[0], 3000), rng.uniform(lo[1], hi[1], 3000)
     d = rng.uniform(1, 3, 3000).astype(np.float32)
     idx, pix, slack = depth_slack(u, v, d, H, W)
     z = np.full((H, W), np.inf)
@@ -195,7 +199,11 @@ def test_depth_slack_is_a_2x2_splatted_zbuffer():
     inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
     assert np.array_equal(idx, np.flatnonzero(inside)) and np.array_equal(pix, (row * W + col)[inside])
     np.testing.assert_allclose(slack, d[inside] - z[row[inside], col[inside]])
-    assert (slack >= 0).all() and (slack == 0).sum() > 100
+    assert (slack >= 0).all()
+    if spread != "none":
+        assert (slack == 0).sum() > (100 if spread == "image" else 2)
+    else:
+        assert len(idx) == 0
 
 
 def test_backdrop_rows_give_the_same_test_as_backdrop_like():

@@ -11,8 +11,8 @@ from dancestream.engine.stage import Context
 from dancestream.errors import GraphError
 from dancestream.grid import Grid
 from dancestream.stages import projection
-from dancestream.stages.hull import CarveHull, carve
-from dancestream.stages.hull_lut import build_lut, morton_offsets
+from dancestream.stages.hull import CarveHull, carve, lookup_images
+from dancestream.stages.hull_lut import Frame, build_lut, cell_masks, morton_offsets
 from dancestream.take.calibration import look_at
 
 
@@ -99,6 +99,27 @@ def test_morton_blocks_are_contiguous():
 
 @pytest.mark.parametrize("lookup", ["cell", "pixel"])
 @pytest.mark.parametrize("keep_outside", [False, True])
+def test_lookup_images_are_the_bordered_stack(keep_outside, lookup):
+    # camera c's lookup image sits at rows c * (H + 2) + 1.., columns 1.. of the stack, framed by
+    # a one-pixel border holding the off-image value; Frame.pixel indexes it, border included
+    rng = np.random.default_rng(2)
+    masks = rng.random((3, 7, 9)) < 0.3
+    look = cell_masks(masks) if lookup == "cell" else masks
+    H, W = look.shape[1:]
+    frame = Frame(3, H, W)
+    img = lookup_images(masks, frame, lookup, keep_outside)
+    assert img.shape == frame.shape and img.dtype == np.uint8
+    blocks = img.reshape(3, H + 2, W + 2)
+    assert np.array_equal(blocks[:, 1:-1, 1:-1], look)
+    ring = np.ones((H + 2, W + 2), bool)
+    ring[1:-1, 1:-1] = False
+    assert (blocks[:, ring] == int(keep_outside)).all()
+    r, c = np.meshgrid(np.arange(-1, H + 1), np.arange(-1, W + 1), indexing="ij")
+    assert np.array_equal(img.reshape(-1)[frame.pixel(2, r, c)], blocks[2])
+
+
+@pytest.mark.parametrize("lookup", ["cell", "pixel"])
+@pytest.mark.parametrize("keep_outside", [False, True])
 def test_carve_equals_plain_reference(keep_outside, lookup):
     # an odd grid (not a multiple of the block, padding exercised) that sticks out of the images
     grid = Grid((-1.3, -1.1, 0.0), (1.3, 1.2, 2.3), 0.06)
@@ -129,11 +150,14 @@ def test_carve_random_masks_blocks_and_groups():
 
 
 def test_close_camera_needs_wide_offsets():
-    # a long lens: a block's pixel box is taller than 16-bit offsets allow (32-bit fallback)
+    # a long lens: a block's pixels span more than 16-bit offsets allow (32-bit fallback), its
+    # boxes most of the image (partly off it)
     grid = Grid((-0.16, -0.16, 0.92), (0.16, 0.16, 1.24), 0.01)
     cams = ring_cameras(3) + [look_at("tele", (2.0, 0.3, 1.16), (0, 0, 1.16), 4000.0, dist=np.array([0.05, 0, 0, 0, 0]))]
     lut = build_lut(cams, grid, block=16)
     assert lut.offsets[-1].dtype == np.int32 and lut.offsets[0].dtype == np.uint16
+    w = lut.levels[0].rec[:, :, 2].max(axis=1)
+    assert w[-1] >= 150 and w[:3].max() < 40, w
     rng = np.random.default_rng(5)
     masks = np.stack([cv2.GaussianBlur(rng.random((240, 320)).astype(np.float32), (0, 0), 9) > 0.45 for _ in cams])
     assert np.array_equal(carve(masks, lut), plain_hull(masks, cams, grid))

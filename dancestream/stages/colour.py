@@ -191,7 +191,8 @@ def depth_slack(u: np.ndarray, v: np.ndarray, depth: np.ndarray, height: int,
 
     Each voxel writes its depth to the 2x2 pixels around its projection (so a surface leaves no
     holes for voxels behind it to show through); a voxel's slack is its depth minus the nearest
-    depth at the pixel of its centre (0 for the front voxel).
+    depth at the pixel of its centre (0 for the front voxel). The z-buffer covers only the box of
+    the projected voxels.
 
     Returns
     -------
@@ -212,11 +213,20 @@ def depth_slack(u: np.ndarray, v: np.ndarray, depth: np.ndarray, height: int,
         idx = np.flatnonzero(ok)
         fu, fv, d, uu, vv = fu[idx], fv[idx], depth[idx], u[idx], v[idx]
     c0, r0 = fu.astype(np.int32), fv.astype(np.int32)
-    w2 = width + 2
-    zbuf = np.full((height + 2) * w2, np.inf, dtype=np.float32)
-    np.minimum.at(zbuf, (r0 + 1) * w2 + (c0 + 1), d)
+    if len(d) == 0:
+        return idx, np.zeros(0, np.int32), np.zeros(0, np.float32)
+    # the z-buffer over the box of the projected voxels only (one pixel of margin: the splat and
+    # the nearest pixel reach one pixel down and right of a voxel's floor position)
+    ra, ca = int(r0.min()), int(c0.min())
+    h2, w2 = int(r0.max()) - ra + 3, int(c0.max()) - ca + 3
+    zbuf = np.full(h2 * w2, np.inf, dtype=np.float32)
+    base = r0 - (ra - 1)
+    base *= w2
+    base += c0
+    base -= ca - 1
+    np.minimum.at(zbuf, base, d)
     # the 2x2 splat: pixel (r, c) takes the nearest voxel whose floor position is (r-1..r, c-1..c)
-    zbuf = cv2.erode(zbuf.reshape(height + 2, w2), _SPLAT, anchor=(1, 1), borderType=cv2.BORDER_CONSTANT,
+    zbuf = cv2.erode(zbuf.reshape(h2, w2), _SPLAT, anchor=(1, 1), borderType=cv2.BORDER_CONSTANT,
                      borderValue=np.inf).reshape(-1)
     # nearest pixel (the fractional part u - floor(u) is exact in the inputs' precision)
     col = c0 + (uu - fu >= 0.5)
@@ -224,7 +234,11 @@ def depth_slack(u: np.ndarray, v: np.ndarray, depth: np.ndarray, height: int,
     inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
     if not inside.all():
         idx, row, col, d = idx[inside], row[inside], col[inside], d[inside]
-    slack = d - zbuf[(row + 1) * w2 + (col + 1)]
+    at = row - (ra - 1)
+    at *= w2
+    at += col
+    at -= ca - 1
+    slack = d - np.take(zbuf, at)
     return idx, row * width + col, slack
 
 
@@ -260,7 +274,6 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
     sl = tuple(slice(a, b) for a, b in box)
     padded = np.pad(occ[sl], 1)
     sb = _surface_box(occ[sl], padded)
-    surf[sl] = sb
     bshape = sb.shape
     i, j, k = np.unravel_index(np.flatnonzero(sb), bshape)
     N, C = len(i), len(static.cameras)
@@ -269,6 +282,7 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
         ijk[a] = ix
         ijk[a] += start
     flat = ((i + box[0][0]) * Y + (j + box[1][0])) * Z + (k + box[2][0])
+    surf.reshape(-1)[flat] = True  # (touches only the pages holding surface voxels)
     H, W = images.shape[1:3]
     # camera coordinates of the voxel centres, all cameras in one product (3C, 3) @ (3, N) (rows
     # per camera and axis: the layout the loop reads)
@@ -297,7 +311,7 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
         if static.background_distance > 0:
             rows = np.take(backdrop[c], p, axis=0)
             fg = np.flatnonzero(~_backdrop_like_rows(col, rows, static.background_distance))
-            seen, col, sl_ = seen[fg], np.take(col, fg, axis=0), sl_[fg]
+            seen, col, sl_ = np.take(seen, fg), np.take(col, fg, axis=0), np.take(sl_, fg)
         pair_vox.append(seen)
         pair_col.append(col * (static.gain[c] / frame_gains[c]))
         slack[c, seen] = sl_
@@ -311,7 +325,7 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
     cols = np.concatenate(pair_col).reshape(-1, 3)
     cams_of = np.repeat(np.arange(C), [len(x) for x in pair_vox])
     use = np.flatnonzero(valid[cams_of, vox])
-    vox_u = vox[use]
+    vox_u = np.take(vox, use)
     n = np.bincount(vox_u, minlength=N)
     ninv = (1.0 / np.maximum(n, 1)).astype(np.float32)
     d2 = np.zeros(len(use), dtype=np.float32)
@@ -325,19 +339,21 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
     np.minimum.at(dmin, vox_u, d2)
     tie = d2 == dmin[vox_u]
     best = np.full(N, len(cols), dtype=np.int64)
-    np.minimum.at(best, vox_u[tie], use[tie])
+    np.minimum.at(best, np.compress(tie, vox_u), np.compress(tie, use))
     coloured = n > 0
     out = np.zeros((N, 3), dtype=np.uint8)
-    out[coloured] = np.clip(np.rint(np.take(cols, best[coloured], axis=0)), 0, 255).astype(np.uint8)
+    cidx = np.flatnonzero(coloured)
+    out[cidx] = np.clip(np.rint(np.take(cols, np.take(best, cidx), axis=0)), 0, 255).astype(np.uint8)
     lone = ~coloured
     if static.fill and lone.any() and coloured.any():
         # surface voxels no camera sees usably take the colour of the nearest coloured one
         pts = ijk.T.astype(np.float64)  # (what cKDTree works in)
-        tree = cKDTree(pts[coloured], balanced_tree=False, compact_nodes=False)
-        d, near = tree.query(pts[lone], k=1, eps=1.0, distance_upper_bound=8.0)
+        lidx = np.flatnonzero(lone)
+        tree = cKDTree(np.take(pts, cidx, axis=0), balanced_tree=False, compact_nodes=False)
+        d, near = tree.query(np.take(pts, lidx, axis=0), k=1, eps=1.0, distance_upper_bound=8.0)
         got = np.isfinite(d)
-        src = np.take(np.flatnonzero(coloured), near[got])
-        out.view("V3").reshape(-1)[np.flatnonzero(lone)[got]] = out.view("V3").reshape(-1)[src]
+        src = np.take(cidx, np.compress(got, near))
+        out.view("V3").reshape(-1)[np.compress(got, lidx)] = out.view("V3").reshape(-1)[src]
     rgb.reshape(-1, 3).view("V3").reshape(-1)[flat] = out.view("V3").reshape(-1)  # (3-byte items: one scatter)
     n = n.astype(int)
     return rgb, surf, {"n_surface": int(N), "uncoloured": int((n == 0).sum())}

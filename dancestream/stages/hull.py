@@ -1,16 +1,20 @@
 """The visual hull: a voxel is occupied when its centre projects inside every silhouette.
 
-:func:`carve` is coarse to fine: top blocks, then their sub-blocks, down to voxels. For each
-camera a block is *empty* (no silhouette pixel in the box of its voxels' pixels: carved),
-*full* (every pixel of the box is silhouette and every voxel is on the image: that camera needs
-no finer test) or *mixed*; only blocks mixed in some camera are refined, and only against the
-cameras where they are mixed. Box counts come from summed-area tables (``cv2.integral``). The
-boxes are computed from the real projected voxel centres (:mod:`dancestream.stages.hull_lut`),
-so the result equals projecting every voxel centre and AND-ing the silhouettes. The box levels
-test the (block, camera) pairs still mixed in two vectorised passes (the first third of the
-cameras, then the others for the blocks still alive), reading one 64-bit record per pair and one
-summed-area table of all cameras' lookup images stacked; the voxel level goes camera by camera,
-skipping voxels already carved. The output grid is allocated lazily (:func:`zeros_lazy`).
+:func:`carve` is coarse to fine: groups of top blocks, top blocks, their sub-blocks, down to
+voxels. For each camera a block is *empty* (no silhouette pixel in the box of its voxels'
+pixels: carved), *full* (every pixel of the box is silhouette and every voxel is on the image:
+that camera needs no finer test, for the block and all its sub-blocks) or *mixed*; only blocks
+mixed in some camera are refined, and only against the cameras where they are mixed. Box counts
+come from one summed-area table (``cv2.integral``) of all cameras' lookup images stacked
+(:class:`dancestream.stages.hull_lut.Frame`). The boxes are computed from the real projected
+voxel centres (:mod:`dancestream.stages.hull_lut`), so the result equals projecting every voxel
+centre and AND-ing the silhouettes.
+
+The coarsest level tests every camera of every block in two vectorised passes (the first third
+of the cameras, then the others for the blocks still alive); the finer levels and the voxels go
+camera by camera over the (block, camera) pairs still mixed, skipping blocks already carved.
+Full blocks are written as runs of 2-, 4- or 8-byte words; the output grid is allocated lazily
+(:func:`zeros_lazy`).
 
 "Inside the silhouette" for a projected centre is the ``lookup`` rule
 (:func:`dancestream.stages.hull_lut.lookup_index`): by default any of the 4 pixels around the
@@ -26,7 +30,10 @@ import numpy as np
 
 from dancestream.engine.stage import Context, FrameStage, Var
 from dancestream.errors import GraphError
-from dancestream.stages.hull_lut import LOOKUPS, HullLUT, build_lut, cell_masks, unpack_boxes
+from dancestream.stages.hull_lut import LOOKUPS, Frame, HullLUT, Level, build_lut
+
+_K22 = np.ones((2, 2), np.uint8)
+_WORD = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}
 
 
 def zeros_lazy(shape: tuple[int, ...], dtype) -> np.ndarray:
@@ -39,63 +46,148 @@ def zeros_lazy(shape: tuple[int, ...], dtype) -> np.ndarray:
     return np.frombuffer(mmap.mmap(-1, n), dtype=dtype).reshape(shape)
 
 
-def _fill_blocks(out: np.ndarray, lut: HullLUT, blocks: np.ndarray, first: np.ndarray, size: int) -> None:
-    """Set the voxels of Morton sub-blocks of edge ``size`` to True: sub-block ``i`` is the
-    ``size^3`` voxels from Morton index ``first[i]`` of top block ``blocks[i]`` (one flat scatter)."""
+def lookup_images(masks: np.ndarray, frame: Frame, lookup: str, keep_outside: bool) -> np.ndarray:
+    """The stacked, bordered lookup images of a frame (:class:`dancestream.stages.hull_lut.Frame`), uint8.
+
+    ``"cell"``: pixel ``(r, c)`` of a camera's lookup image is set when any of mask pixels
+    ``(r-1..r, c-1..c)`` is (:func:`dancestream.stages.hull_lut.cell_masks`): one 2x2 dilation
+    of all cameras at once (the zero rows between the cameras keep them apart).
+    """
+    C, H, W = masks.shape
+    if lookup == "cell":
+        # mask pixel (r, c) at (r + 1, c + 1) of a (H + 3, W + 3) block; the dilation moves it to
+        # lookup pixels (r..r+1, c..c+1), i.e. image rows r + 1 .. r + 2 of the bordered (H + 3) block
+        P = np.zeros((C, H + 3, W + 3), np.uint8)
+        P[:, 1:H + 1, 1:W + 1] = masks.view(np.uint8)
+        img = cv2.dilate(P.reshape(C * (H + 3), W + 3), _K22, anchor=(1, 1), borderType=cv2.BORDER_CONSTANT,
+                         borderValue=0)
+    else:
+        img = np.zeros((C * (H + 2), W + 2), np.uint8)
+        img.reshape(C, H + 2, W + 2)[:, 1:H + 1, 1:W + 1] = masks.view(np.uint8)
+    if keep_outside:
+        b = img.reshape(frame.cameras, frame.height + 2, frame.width + 2)
+        b[:, 0], b[:, -1], b[:, :, 0], b[:, :, -1] = 1, 1, 1, 1
+    return img
+
+
+def _counts(g: np.ndarray, sat: np.ndarray, keep: bool) -> tuple[np.ndarray, np.ndarray]:
+    """``(empty, full)`` of box records ``g`` ``(..., 4)`` (:func:`dancestream.stages.hull_lut.box_records`)."""
+    p00, p11, w, area = g[..., 0], g[..., 1], g[..., 2], g[..., 3]
+    cnt = np.take(sat, p11)
+    cnt += np.take(sat, p00)
+    cnt -= np.take(sat, p00 + w)
+    cnt -= np.take(sat, p11 - w)
+    if keep:  # off-image voxels count as inside: empty needs every voxel on the image
+        return (cnt == 0) & (area >= 0), (cnt == area) | (cnt == ~area)
+    return cnt == 0, cnt == area  # off-image voxels are carved: full needs every voxel on the image
+
+
+def _first_level(lv: Level, ids: np.ndarray, sat: np.ndarray, keep: bool, passes: list[np.ndarray]):
+    """Every camera of blocks ``ids`` in vectorised passes over camera subsets (a pass tests only
+    the blocks no earlier pass carved). Returns ``dead, done, full`` (``full`` ``(C, n)`` in the
+    order of the cameras in ``passes``)."""
+    C, N = lv.rec.shape[:2]
+    rec = lv.rec.reshape(-1, 4)
+    n = len(ids)
+    dead = np.zeros(n, dtype=bool)
+    full = np.ones((C, n), dtype=bool)  # rows of carved blocks are left True (unused)
+    live = np.arange(n)
+    k = 0
+    for cams in passes:
+        sub = np.take(ids, live)
+        q = (cams.astype(np.int64) * N)[:, None] + sub[None, :]
+        empty, f = _counts(np.take(rec, q, axis=0), sat, keep)
+        full[k:k + len(cams), live] = f
+        dead[live] = np.logical_or.reduce(empty, axis=0)
+        live = np.flatnonzero(~dead)
+        k += len(cams)
+    done = np.logical_and.reduce(full, axis=0)
+    done &= ~dead
+    return dead, done, full
+
+
+def _next_level(lv: Level, ids: np.ndarray, full: np.ndarray, order: np.ndarray, sat: np.ndarray, keep: bool):
+    """Camera by camera (``order``) over the pairs not yet full (``full`` ``(C, n)``, updated in
+    place), skipping the blocks already carved. Returns ``dead, done``."""
+    N = lv.rec.shape[1]
+    rec = lv.rec.reshape(-1, 4)
+    dead = np.zeros(len(ids), dtype=bool)
+    for i, c in enumerate(order):
+        row = full[i]
+        sel = np.flatnonzero(~(row | dead))
+        if len(sel) == 0:
+            continue
+        q = np.take(ids, sel)
+        q += int(c) * N
+        empty, f = _counts(np.take(rec, q, axis=0), sat, keep)
+        dead[np.compress(empty, sel)] = True
+        row[np.compress(f, sel)] = True
+    done = np.logical_and.reduce(full, axis=0)
+    done &= ~dead
+    return dead, done
+
+
+def _voxel_level(lut: HullLUT, ids: np.ndarray, full: np.ndarray, flat: np.ndarray) -> np.ndarray:
+    """Voxels camera by camera over the cameras not full for them, skipping those already
+    carved; returns ``dead``."""
+    dead = np.zeros(len(ids), dtype=bool)
+    shift = 3 * (lut.block.bit_length() - 1)  # voxel id >> shift: its top block
+    for i, c in enumerate(lut.order):
+        sel = np.flatnonzero(~(full[i] | dead))
+        if len(sel) == 0:
+            continue
+        b = np.take(ids, sel)
+        pix = np.take(lut.base[c], b >> shift)
+        pix += np.take(lut.offsets[c], b)
+        v = np.take(flat, pix)
+        dead[np.compress(v == 0, sel)] = True
+    return dead
+
+
+def _fill(out: np.ndarray, lut: HullLUT, blocks: np.ndarray, sub: np.ndarray, size: int) -> None:
+    """Set the voxels of sub-blocks ``sub`` (Morton index at edge ``size``) of top blocks
+    ``blocks``, as z-runs of ``size`` bytes written as words of up to 8 bytes."""
     if len(blocks) == 0:
         return
-    run = np.arange(size**3)
-    out.reshape(-1)[(lut.origin_flat[blocks][:, None] + lut.local_flat[first[:, None] + run]).reshape(-1)] = True
+    word = min(size, 8)
+    runs = _runs(lut, size)
+    n = size * size * (size // word)
+    idx = np.repeat(np.take(lut.origin_flat, blocks) // word, n)
+    idx += np.take(runs, sub, axis=0).reshape(-1)
+    dt = _WORD[word]
+    out.reshape(-1).view(dt)[idx] = dt(int.from_bytes(b"\x01" * word, "little"))
 
 
-def _box_level(lv, ids: np.ndarray, mixed: np.ndarray, sat: np.ndarray, W1: int, keep: bool,
-               passes: list[np.ndarray]) -> np.ndarray:
-    """Test the (camera, block) pairs still mixed at a box level; returns ``dead``.
-
-    ``mixed`` ``(C, n)`` is updated in place. The cameras are tested in ``passes`` (arrays of
-    camera indices): each pass tests all its cameras' pairs in one vectorised sweep, skipping
-    the blocks an earlier pass carved.
-    """
-    n = len(ids)
-    N = lv.rec.shape[1]
-    dead = np.zeros(n, dtype=bool)
-    for i, cams_sel in enumerate(passes):
-        sub = mixed[cams_sel]
-        if i:
-            sub &= ~dead
-        pair = np.flatnonzero(sub)
-        counts = np.count_nonzero(sub, axis=1)
-        local = np.repeat(np.arange(len(cams_sel), dtype=np.int64) * n, counts)
-        rows = pair - local
-        cams = np.repeat(cams_sel, counts)
-        p00, h, w, alls = unpack_boxes(lv.rec.reshape(-1)[cams * N + ids[rows]])
-        p10 = p00 + h * W1
-        cnt = (sat[p10 + w] + sat[p00]) - (sat[p00 + w] + sat[p10])
-        if keep:  # off-image voxels count as inside: empty needs every voxel on the image
-            empty, full = (cnt == 0) & alls, cnt == h * w
-        else:  # off-image voxels are carved: full needs every voxel on the image
-            empty, full = cnt == 0, (cnt == h * w) & alls
-        mixed.reshape(-1)[cams[full] * n + rows[full]] = False  # (flat: 2-d fancy indexing is slow)
-        dead[rows[empty]] = True
-    mixed[:, dead] = False
-    return dead
+def _runs(lut: HullLUT, size: int) -> np.ndarray:
+    """``(nsub, size^2 * size / word)`` word offsets (from the top block's origin) of the z-runs
+    of each Morton sub-block of edge ``size``; cached on the table."""
+    cache = lut.__dict__.setdefault("_runs", {})
+    if size not in cache:
+        word = min(size, 8)
+        tab = np.sort(lut.local_flat.reshape(-1, size**3), axis=1)  # a sub-block's z-runs are contiguous
+        cache[size] = np.ascontiguousarray(tab[:, ::word] // word)
+    return cache[size]
 
 
-def _voxel_level(lut: HullLUT, ids: np.ndarray, mixed: np.ndarray, flat: np.ndarray) -> np.ndarray:
-    """Test voxels camera by camera (skipping those already carved); returns ``dead``."""
-    dead = np.zeros(len(ids), dtype=bool)
-    shift = 3 * (lut.block.bit_length() - 1)  # log2(block^3)
-    hw = flat.shape[1] - 1
-    for c in lut.order:
-        sub = np.flatnonzero(mixed[c] & ~dead)
-        if len(sub) == 0:
-            continue
-        b = ids[sub]
-        off = lut.offsets[c][b]
-        pix = lut.base[c][b >> shift] + off.astype(np.int32)
-        pix[off == np.iinfo(off.dtype).max] = hw
-        dead[sub[flat[c][pix] == 0]] = True
-    return dead
+_TILES: dict[int, np.ndarray] = {}
+
+
+def _tiles(r: int, n: int) -> np.ndarray:
+    """``np.tile(np.arange(r), n)`` from a cached, grown-on-demand array."""
+    t = _TILES.get(r)
+    if t is None or len(t) < r * n:
+        t = _TILES[r] = np.tile(np.arange(r, dtype=np.int64), max(n, 1 << 16))
+    return t[: r * n]
+
+
+_BYTES8 = np.uint64(0x0101010101010101)
+
+
+def _repeat8(a: np.ndarray) -> np.ndarray:
+    """``np.repeat(a, 8, axis=1)`` of a 2-d bool array: each byte times ``0x0101010101010101``."""
+    w = a.view(np.uint8).astype(np.uint64)
+    w *= _BYTES8
+    return w.view(bool).reshape(a.shape[0], -1)
 
 
 def carve(masks: np.ndarray, lut: HullLUT) -> np.ndarray:
@@ -118,60 +210,52 @@ def carve(masks: np.ndarray, lut: HullLUT) -> np.ndarray:
     want = (C, H - 1, W - 1) if lut.lookup == "cell" else (C, H, W)
     if masks.shape != want:
         raise ValueError(f"masks have shape {masks.shape}, expected {want}")
-    if masks.dtype != bool:
-        masks = np.asarray(masks) != 0
-    if lut.lookup == "cell":
-        masks = cell_masks(masks)
-    m8 = np.ascontiguousarray(masks).view(np.uint8)
-    # one summed-area table over the cameras' lookup images stacked vertically: a box within one
-    # camera's rows counts only that camera's pixels (the rows above cancel out)
-    sat = cv2.integral(m8.reshape(C * H, W), sdepth=cv2.CV_32S).reshape(-1)
-    # box levels: the first third of the cameras (the most different views) for every block, then
-    # the others for the blocks still alive
-    first = max(1, -(-C // 3))
-    passes = [p for p in (lut.order[:first], lut.order[first:]) if len(p)]
-    flat = np.empty((C, H * W + 1), dtype=np.uint8)
-    flat[:, : H * W] = m8.reshape(C, -1)
-    flat[:, H * W] = 1 if lut.keep_outside else 0
+    masks = np.ascontiguousarray(masks if masks.dtype == bool else np.asarray(masks) != 0)
     keep = lut.keep_outside
+    img = lookup_images(masks, lut.frame, lut.lookup, keep)
+    sat = cv2.integral(img, sdepth=cv2.CV_32S).reshape(-1)
+    flat = img.reshape(-1)
+    first = max(1, -(-C // 3))  # the first third of the cameras (the most different views), then the others
+    passes = [p for p in (lut.order[:first], lut.order[first:]) if len(p)]
     out = zeros_lazy(lut.padded, bool)
     B = lut.block
     if lut.group is not None:
-        ids = np.arange(len(lut.members), dtype=np.int64)
-        mixed = np.ones((C, len(ids)), dtype=bool)
-        dead = _box_level(lut.group, ids, mixed, sat, W + 1, keep, passes)
-        done = ~np.logical_or.reduce(mixed, axis=0)
-        full = lut.members[ids[done & ~dead]].reshape(-1)
-        full = full[full >= 0]
-        _fill_blocks(out, lut, full, np.zeros(len(full), np.int64), B)
-        rows = lut.members[ids[~done]]
-        mixed = np.repeat(mixed[:, ~done], rows.shape[1], axis=1)
-        rows = rows.reshape(-1)
-        ok = rows >= 0
-        ids, mixed = rows[ok].astype(np.int64), mixed[:, ok]
+        dead, done, full = _first_level(lut.group, np.arange(len(lut.members), dtype=np.int64), sat, keep, passes)
+        top = lut.members[done].reshape(-1)
+        top = top[top >= 0].astype(np.int64)
+        _fill(out, lut, top, np.zeros(len(top), np.int64), B)
+        live = np.flatnonzero(~(dead | done))
+        rows = lut.members[live]
+        ok = (rows >= 0).reshape(-1)
+        ids = np.compress(ok, rows.reshape(-1)).astype(np.int64)
+        full = np.compress(ok, np.repeat(full[:, live], rows.shape[1], axis=1), axis=1)
     else:
         ids = np.arange(len(lut.origin), dtype=np.int64)
-        mixed = np.ones((C, len(ids)), dtype=bool)
+        full = None
 
     for li, size in enumerate(lut.sizes):
         if len(ids) == 0:
             break
         nsub = (B // size) ** 3  # a power of two: sub-block k, j of an id is id >> log2(nsub), id & (nsub - 1)
+        lg = nsub.bit_length() - 1
         if size == 1:
-            shift = nsub.bit_length() - 1
-            dead = _voxel_level(lut, ids, mixed, flat)
-            alive = ids[~dead]
-            out.reshape(-1)[lut.origin_flat[alive >> shift] + lut.local_flat[alive & (nsub - 1)]] = True
+            dead = _voxel_level(lut, ids, np.zeros((C, len(ids)), bool) if full is None else full, flat)
+            alive = np.compress(~dead, ids)
+            idx = np.take(lut.origin_flat, alive >> lg)
+            idx += np.take(lut.local_flat, alive & (nsub - 1))
+            out.reshape(-1)[idx] = True
             break
-        dead = _box_level(lut.levels[li], ids, mixed, sat, W + 1, keep, passes)
-        done = ~np.logical_or.reduce(mixed, axis=0)
-        fin = ids[done & ~dead]
-        if len(fin):
-            _fill_blocks(out, lut, fin >> (nsub.bit_length() - 1), (fin & (nsub - 1)) * size**3, size)
-        ids, mixed = ids[~done], mixed[:, ~done]
+        if full is None:
+            dead, done, full = _first_level(lut.levels[li], ids, sat, keep, passes)
+        else:
+            dead, done = _next_level(lut.levels[li], ids, full, lut.order, sat, keep)
+        fin = np.compress(done, ids)
+        _fill(out, lut, fin >> lg, fin & (nsub - 1), size)
+        live = np.flatnonzero(~(dead | done))
         r = (size // lut.sizes[li + 1]) ** 3
-        ids = (ids[:, None] * r + np.arange(r)).reshape(-1)
-        mixed = np.repeat(mixed, r, axis=1)
+        ids = np.repeat(np.take(ids, live) * r, r)
+        ids += _tiles(r, len(live))
+        full = _repeat8(np.take(full, live, axis=1)) if r == 8 else np.repeat(np.take(full, live, axis=1), r, axis=1)
     X, Y, Z = lut.shape
     if out.shape != (X, Y, Z):
         out = np.ascontiguousarray(out[:X, :Y, :Z])

@@ -5,12 +5,13 @@ top block voxels are stored in Morton (Z-) order, so every aligned sub-cube of `
 contiguous run and the children of sub-block ``n`` are ``n * r + arange(r)``. Above the top
 blocks, *groups* of ``g^3`` top blocks form one more level. For every camera and every block of
 every level the table keeps the bounding box of the pixels of the block's voxel centres —
-computed from the actual projected centres, so it is exact under lens distortion — as a corner
-index into the camera's summed-area table, a height and width and whether every voxel is on the
-image, packed in one 64-bit record; at the voxel level it keeps each voxel centre's pixel as a
-16-bit offset from its top block's box corner (about 2 bytes per voxel and camera). Only top
-blocks that can ever be occupied are kept (in carve mode: blocks with at least one voxel centre
-inside every image).
+computed from the actual projected centres, so it is exact under lens distortion — as the four
+int32 of :func:`box_records` (two corners in the summed-area table, the width, the area and
+whether every voxel is on the image); at the voxel level it keeps each voxel centre's pixel in
+the cameras' stacked lookup images (:class:`Frame`) as a 16-bit offset from its top block's lowest
+one (about 2 bytes per voxel and camera; 32-bit for a camera where a block spans more pixels).
+Only top blocks that can ever be occupied are kept (in carve mode: blocks with at least one voxel
+centre inside every image).
 """
 from __future__ import annotations
 
@@ -34,39 +35,77 @@ def morton_offsets(block: int) -> np.ndarray:
     return ijk
 
 
+@dataclass(frozen=True)
+class Frame:
+    """Geometry of the stacked lookup images of a frame.
+
+    Camera ``c``'s lookup image ``(H, W)`` is rows ``c * (H + 2) + 1 ..`` and columns ``1 .. W``
+    of one ``(C * (H + 2), W + 2)`` uint8 image with a one-pixel border around each camera
+    (the border holds the off-image value: 0 in carve mode, 1 with ``keep_outside``). A voxel
+    centre off an image reads the border; the summed-area table of the stacked image
+    (``(C * (H + 2) + 1, W + 3)``) counts the pixels of any box within one camera.
+    """
+
+    cameras: int
+    height: int  # lookup image rows H
+    width: int  # lookup image columns W
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.cameras * (self.height + 2), self.width + 2
+
+    def pixel(self, cam: int, row: np.ndarray, col: np.ndarray) -> np.ndarray:
+        """Flat index (int32) of lookup pixels ``(row, col)`` of camera ``cam`` in the stacked image."""
+        out = row.astype(np.int32)
+        out += cam * (self.height + 2) + 1
+        out *= self.width + 2
+        out += col
+        out += 1
+        return out
+
+    def sat_index(self, cam: int, row: np.ndarray, col: np.ndarray) -> np.ndarray:
+        """Flat index (int32) in the summed-area table of the top-left corner of lookup pixel ``(row, col)``."""
+        out = row.astype(np.int32)
+        out += cam * (self.height + 2) + 1
+        out *= self.width + 3
+        out += col
+        out += 1
+        return out
+
+
 @dataclass
 class Level:
     """Blocks of one level, per camera: the pixel box of each block's voxel centres.
 
-    One 64-bit record per camera and block (:func:`pack_boxes`), so testing a block reads one
-    cache line and the 8 children of a block are 64 contiguous bytes: the low 32 bits hold
-    ``p00``, the flat index ``(c * H + r0) * (W + 1) + c0`` of the box's top-left corner in the
-    summed-area table of the cameras' lookup images ``(H, W)`` stacked vertically; the high 32
-    bits the box height ``h`` (bits 0-14) and width ``w`` (bits 15-29), 0 when no voxel of the
-    block is on the image, and bit 30 set when every voxel of the block is on the image.
+    ``rec`` ``(C, N, 4)`` int32 (:func:`box_records`): a box test reads one 16-byte record.
     """
 
     size: int
-    rec: np.ndarray  # (C, N) uint64
+    rec: np.ndarray  # (C, N, 4) int32
 
     @property
     def nbytes(self) -> int:
         return self.rec.nbytes
 
 
-def pack_boxes(p00: np.ndarray, h: np.ndarray, w: np.ndarray, alls: np.ndarray) -> np.ndarray:
-    """The 64-bit records of :class:`Level` (``h``, ``w`` < 2^15: the pixel rows/cols are int16)."""
-    hi = h.astype(np.uint64) | (w.astype(np.uint64) << np.uint64(15)) | (alls.astype(np.uint64) << np.uint64(30))
-    return (hi << np.uint64(32)) | p00.astype(np.uint32).astype(np.uint64)
+def box_records(frame: Frame, cam: int, r0: np.ndarray, c0: np.ndarray, h: np.ndarray, w: np.ndarray,
+                alls: np.ndarray) -> np.ndarray:
+    """Records ``(N, 4)`` int32 ``p00, p11, w, A`` of boxes of lookup rows ``r0 .. r0 + h``, columns
+    ``c0 .. c0 + w`` of camera ``cam``.
 
-
-def unpack_boxes(rec: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``(p00, h, w, alls)`` (int32, int32, int32, bool) of :class:`Level` records."""
-    hi = (rec >> np.uint64(32)).astype(np.uint32)
-    p00 = rec.astype(np.uint32).view(np.int32)
-    h = (hi & np.uint32(0x7FFF)).view(np.int32)
-    w = ((hi >> np.uint32(15)) & np.uint32(0x7FFF)).view(np.int32)
-    return p00, h, w, (hi >> np.uint32(30)) != 0
+    ``p00``, ``p11`` index the summed-area table (:class:`Frame`) at the box's top-left and
+    bottom-right corners (``p01 = p00 + w``, ``p10 = p11 - w``), so the box holds
+    ``sat[p11] + sat[p00] - sat[p00 + w] - sat[p11 - w]`` foreground pixels; ``A`` is the area
+    ``h * w`` when every voxel of the block is on the image (``alls``), else ``~(h * w)`` (< 0).
+    """
+    out = np.empty((len(r0), 4), dtype=np.int32)
+    out[:, 0] = p00 = frame.sat_index(cam, r0, c0)
+    h = h.astype(np.int32)
+    out[:, 1] = p00 + h * (frame.width + 3) + w
+    out[:, 2] = w
+    area = h * w
+    out[:, 3] = np.where(alls, area, ~area)
+    return out
 
 
 @dataclass
@@ -80,13 +119,14 @@ class HullLUT:
     keep_outside: bool
     image_hw: tuple[int, int]  # size of the lookup images (masks, or masks + 1 for "cell")
     lookup: str
+    frame: Frame
     order: np.ndarray  # camera processing order (most different views first)
     origin: np.ndarray  # (K, 3) int32 voxel origin of each kept top block
     members: np.ndarray | None  # (G, g^3) int32 kept top blocks of each group, -1 for none
     group: Level | None
     levels: list[Level]  # one per Morton size > 1
-    base: np.ndarray  # (C, K) int32 flat lookup-image index of each top block's box corner
-    offsets: list[np.ndarray]  # per camera (K * B^3,) voxel pixel minus base (uint16 or int32); max = off-image
+    base: np.ndarray  # (C, K) int64 stacked lookup-image index of the lowest voxel pixel of each top block
+    offsets: list[np.ndarray]  # per camera (K * B^3,) voxel pixel minus its block's base (uint16, or int32)
     local: dict[int, np.ndarray]  # size -> local origins of the sub-blocks, Morton order
     origin_flat: np.ndarray  # (K,) int64 flat index of each top block's origin in the padded grid
     local_flat: np.ndarray  # (B^3,) int64 flat offset of each Morton-ordered voxel in the padded grid
@@ -98,70 +138,62 @@ class HullLUT:
         return n + sum(lv.nbytes for lv in self.levels + ([self.group] if self.group is not None else []))
 
 
-def _halve(a: np.ndarray, fn, axis: int) -> np.ndarray:
-    """Reduce a power-of-two-long ``axis`` with ``fn`` by halving (fast on short axes)."""
-    while a.shape[axis] > 1:
-        h = a.shape[axis] // 2
-        lo = [slice(None)] * a.ndim
-        hi = [slice(None)] * a.ndim
-        lo[axis], hi[axis] = slice(0, h), slice(h, None)
-        a = fn(a[tuple(lo)], a[tuple(hi)])
-    return np.squeeze(a, axis=axis)
+def _reduce_axis(a: np.ndarray, fn, axis: int) -> np.ndarray:
+    """Reduce a short ``axis`` with the binary ufunc ``fn``, one slice at a time (strided slices
+    along a short axis are far faster than ``fn.reduce`` or halving there)."""
+    a = np.moveaxis(a, axis, 0)
+    out = fn(a[0], a[1]) if len(a) > 1 else a[0].copy()
+    for k in range(2, len(a)):
+        fn(out, a[k], out=out)
+    return out
 
 
 def _stats_from_pixels(rows: np.ndarray, cols: np.ndarray, inside: np.ndarray) -> np.ndarray:
     """Box statistics ``(..., 6)`` int16 = r0, c0, r1, c1 (one past), n_inside, n_total over the
-    last (power-of-two, <= 64) axis of voxel rows/cols."""
+    last (short) axis of voxel rows/cols."""
     out = np.empty(rows.shape[:-1] + (6,), dtype=np.int16)
     if inside.all():  # the common case: every voxel on the image
-        out[..., 0] = _halve(rows, np.minimum, -1)
-        out[..., 1] = _halve(cols, np.minimum, -1)
-        out[..., 2] = _halve(rows, np.maximum, -1) + 1
-        out[..., 3] = _halve(cols, np.maximum, -1) + 1
+        out[..., 0] = _reduce_axis(rows, np.minimum, -1)
+        out[..., 1] = _reduce_axis(cols, np.minimum, -1)
+        out[..., 2] = _reduce_axis(rows, np.maximum, -1) + 1
+        out[..., 3] = _reduce_axis(cols, np.maximum, -1) + 1
         out[..., 4] = out[..., 5] = rows.shape[-1]
         return out
     big, neg = np.int16(16384), np.int16(-1)
-    out[..., 0] = _halve(np.where(inside, rows, big), np.minimum, -1)
-    out[..., 1] = _halve(np.where(inside, cols, big), np.minimum, -1)
-    out[..., 2] = _halve(np.where(inside, rows, neg), np.maximum, -1) + 1
-    out[..., 3] = _halve(np.where(inside, cols, neg), np.maximum, -1) + 1
-    out[..., 4] = _halve(inside.astype(np.int16), np.add, -1)
+    out[..., 0] = _reduce_axis(np.where(inside, rows, big), np.minimum, -1)
+    out[..., 1] = _reduce_axis(np.where(inside, cols, big), np.minimum, -1)
+    out[..., 2] = _reduce_axis(np.where(inside, rows, neg), np.maximum, -1) + 1
+    out[..., 3] = _reduce_axis(np.where(inside, cols, neg), np.maximum, -1) + 1
+    out[..., 4] = _reduce_axis(inside.astype(np.int16), np.add, -1)
     out[..., 5] = rows.shape[-1]
     return out
 
 
 def _merge_stats(st: np.ndarray) -> np.ndarray:
-    """Merge statistics ``(..., m, 6)`` of ``m`` children (``m`` a power of two) into ``(..., 6)``."""
+    """Merge statistics ``(..., m, 6)`` of ``m`` children into ``(..., 6)``."""
     out = np.empty(st.shape[:-2] + (6,), dtype=np.int32)
-    m = st.shape[-2]
-    if m & (m - 1):
-        out[..., 0:2] = st[..., 0:2].min(axis=-2)
-        out[..., 2:4] = st[..., 2:4].max(axis=-2)
-        out[..., 4:6] = st[..., 4:6].sum(axis=-2)
-        return out
-    out[..., 0:2] = _halve(st[..., 0:2], np.minimum, -2)
-    out[..., 2:4] = _halve(st[..., 2:4], np.maximum, -2)
-    out[..., 4:6] = _halve(st[..., 4:6], np.add, -2)
+    out[..., 0:2] = _reduce_axis(st[..., 0:2], np.minimum, -2)
+    out[..., 2:4] = _reduce_axis(st[..., 2:4], np.maximum, -2)
+    out[..., 4:6] = _reduce_axis(st[..., 4:6], np.add, -2)
     return out
 
 
-def _tables(st: np.ndarray, height: int, width: int, cam: int) -> np.ndarray:
-    """Records (:func:`pack_boxes`) from box statistics ``(N, 6)`` (int16 or int32) of camera
-    ``cam``."""
+def _tables(st: np.ndarray, frame: Frame, cam: int) -> np.ndarray:
+    """Records (:func:`box_records`) from box statistics ``(N, 6)`` (int16 or int32) of camera ``cam``."""
     some = st[:, 4] > 0
     if some.all():
         r0, c0, r1, c1 = (st[:, i].astype(np.int32) for i in range(4))
     else:
         r0, c0, r1, c1 = (np.where(some, st[:, i], 0).astype(np.int32) for i in range(4))
-    return pack_boxes((cam * height + r0) * (width + 1) + c0, r1 - r0, c1 - c0, st[:, 4] == st[:, 5])
+    return box_records(frame, cam, r0, c0, r1 - r0, c1 - c0, st[:, 4] == st[:, 5])
 
 
 def _empty_level(size: int, C: int, n: int) -> Level:
-    return Level(size, np.empty((C, n), np.uint64))
+    return Level(size, np.empty((C, n, 4), np.int32))
 
 
-def _level(size: int, stats: list[np.ndarray], height: int, width: int) -> Level:
-    return Level(size, np.stack([_tables(st, height, width, c) for c, st in enumerate(stats)]))
+def _level(size: int, stats: list[np.ndarray], frame: Frame) -> Level:
+    return Level(size, np.stack([_tables(st, frame, c) for c, st in enumerate(stats)]))
 
 
 def camera_order(cameras: list) -> np.ndarray:
@@ -215,7 +247,8 @@ def cell_masks(masks: np.ndarray) -> np.ndarray:
 
 def _block_pixels(cam, grid, origins: np.ndarray, local: np.ndarray, shape, pad: bool, lookup: str = "cell"):
     """Rows, columns (int16) in the lookup image and on-image flags ``(n, B^3)`` of the voxels of
-    top blocks with voxel ``origins`` ``(n, 3)`` (see :func:`lookup_index`).
+    top blocks with voxel ``origins`` ``(n, 3)`` (see :func:`lookup_index`); a voxel off the image
+    gets the nearest pixel of the image's one-pixel border (:class:`Frame`).
 
     The projection runs in float32; the few centres whose float32 pixel coordinate lies within
     a safety margin of a rounding boundary (or that are close to the camera plane or far off
@@ -248,8 +281,11 @@ def _block_pixels(cam, grid, origins: np.ndarray, local: np.ndarray, shape, pad:
         row.reshape(-1)[k], col.reshape(-1)[k], inside.reshape(-1)[k] = r64, c64, i64
     if pad:
         inside &= ~((origins[:, None, :] + local[None]) >= np.asarray(shape)).any(axis=-1)
-    row = np.where(inside, row, 0).astype(np.int16)
-    col = np.where(inside, col, 0).astype(np.int16)
+    # off the image: the nearest pixel of the one-pixel border around the lookup image ((-1, -1)
+    # behind the camera)
+    hl, wl = (cam.height + 1, cam.width + 1) if lookup == "cell" else (cam.height, cam.width)
+    row = np.clip(np.nan_to_num(row, nan=-1.0), -1, hl).astype(np.int16)
+    col = np.clip(np.nan_to_num(col, nan=-1.0), -1, wl).astype(np.int16)
     return row, col, inside
 
 
@@ -284,7 +320,8 @@ def build_lut(cameras: list, grid, block: int = 8, group: int = 4, keep_outside:
     if any((c.height, c.width) != (H0, W0) for c in cameras):
         raise ValueError("all cameras must have the same image size")
     H, W = (H0 + 1, W0 + 1) if lookup == "cell" else (H0, W0)  # the lookup image
-    if len(cameras) * H * (W + 1) >= 2**31:
+    frame = Frame(len(cameras), H, W)
+    if (len(cameras) * (H + 2) + 1) * (W + 3) >= 2**31:
         raise ValueError(f"{len(cameras)} cameras of {W0}x{H0} pixels: the summed-area tables exceed 32-bit indices")
     local = morton_offsets(block)
     nvox = block**3
@@ -297,33 +334,19 @@ def build_lut(cameras: list, grid, block: int = 8, group: int = 4, keep_outside:
     per_cam: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     fine = min(8, nvox)
     for c in order:
-        offs, bases, sts = [], [], []
-        wide = False
+        off = np.empty((len(cand), nvox), np.int32)
+        base_c = np.empty(len(cand), np.int32)
+        st = np.empty((len(cand), nvox // fine, 6), np.int16)
         for a in range(0, len(cand), chunk_blocks):
             sl = slice(a, a + chunk_blocks)
             row, col, inside = _block_pixels(cameras[c], grid, bxyz[cand[sl]] * block, local, shape, pad, lookup)
             n = len(row)
-            st = _stats_from_pixels(row.reshape(n, -1, fine), col.reshape(n, -1, fine), inside.reshape(n, -1, fine))
-            r0 = np.where(st[:, :, 4] > 0, st[:, :, 0], 16384).min(axis=1).astype(np.int32)
-            c0 = np.where(st[:, :, 4] > 0, st[:, :, 1], 16384).min(axis=1).astype(np.int32)
-            r0, c0 = np.where(r0 == 16384, 0, r0), np.where(c0 == 16384, 0, c0)
-            off = (row.astype(np.int32) - r0[:, None]) * W + (col.astype(np.int32) - c0[:, None])
-            off[~inside] = -1
-            wide |= bool(off.max(initial=0) >= 65535)
-            offs.append(off.astype(np.uint16) if not wide else off)
-            bases.append((r0 * W + c0).astype(np.int32))
-            sts.append(st)
-        if wide:  # some block spans > 65535 pixels of offset: 32-bit offsets for this camera
-            parts = []
-            for o in offs:
-                o32 = o.astype(np.int32)
-                o32[(o == 65535) if o.dtype == np.uint16 else (o < 0)] = np.iinfo(np.int32).max
-                parts.append(o32)
-            off = np.concatenate(parts)
-        else:
-            off = np.concatenate(offs)  # -1 wrapped to 65535: off the image
-        base_c, st = np.concatenate(bases), np.concatenate(sts)
-        del offs, sts
+            st[sl] = _stats_from_pixels(row.reshape(n, -1, fine), col.reshape(n, -1, fine), inside.reshape(n, -1, fine))
+            pix = frame.pixel(int(c), row, col)
+            base_c[sl] = pix.min(axis=1)
+            off[sl] = pix - base_c[sl, None]
+        if off.max(initial=0) < 65536:  # 16-bit offsets unless some block spans more pixels
+            off = off.astype(np.uint16)
         if not keep_outside:
             seen = st[:, :, 4].any(axis=1)
             if not seen.all():
@@ -332,7 +355,7 @@ def build_lut(cameras: list, grid, block: int = 8, group: int = 4, keep_outside:
     final = cand
     K, C = len(final), len(cameras)
     offsets = []
-    base = np.empty((C, K), dtype=np.int32)
+    base = np.empty((C, K), np.int64)
     nlev = len(sizes) - 1
     levels = [_empty_level(sizes[li], C, K * (block // sizes[li]) ** 3) for li in range(nlev)]
     top_stats: list[np.ndarray] = []
@@ -349,7 +372,7 @@ def build_lut(cameras: list, grid, block: int = 8, group: int = 4, keep_outside:
         for li in range(nlev - 1, -1, -1):
             if li < nlev - 1:
                 st = _merge_stats(st.reshape(-1, 8, 6))
-            levels[li].rec[c] = _tables(st, H, W, c)
+            levels[li].rec[c] = _tables(st, frame, c)
         del ids
         if nlev:
             top_stats.append(st)
@@ -368,11 +391,11 @@ def build_lut(cameras: list, grid, block: int = 8, group: int = 4, keep_outside:
         for c in range(C):
             st = np.concatenate([top_stats[c], np.array([[_BIG, _BIG, -1, -1, 0, 0]], dtype=np.int32)])
             gst.append(_merge_stats(st[members]))
-        grp = _level(block * group, gst, H, W)
+        grp = _level(block * group, gst, frame)
     locs = {s: local[:: s**3] for s in sizes}
     origin = (bxyz[final] * block).astype(np.int32)
     Y, Z = padded[1], padded[2]
     o = origin.astype(np.int64)
-    return HullLUT(shape, padded, block, sizes, keep_outside, (H, W), lookup, order, origin, members, grp, levels,
-                   base, offsets, locs, (o[:, 0] * Y + o[:, 1]) * Z + o[:, 2],
+    return HullLUT(shape, padded, block, sizes, keep_outside, (H, W), lookup, frame, order, origin, members, grp,
+                   levels, base, offsets, locs, (o[:, 0] * Y + o[:, 1]) * Z + o[:, 2],
                    (local[:, 0] * Y + local[:, 1]) * Z + local[:, 2])
