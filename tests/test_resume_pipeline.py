@@ -18,7 +18,7 @@ from dancestream.grid import Grid
 from dancestream.synth import make_take
 from dancestream.take.ingest import ingest
 
-FRAMES = 8
+FRAMES = 10  # enough fold frames after the kill point that the kill lands before the end, even under load
 GROUPS = ("silhouettes", "hull", "colour", "labels", "pose", "model")
 
 
@@ -46,8 +46,9 @@ def _arrays(store: Path) -> dict[str, np.ndarray]:
 
 
 def _done(store: Path, group: str) -> int:
+    """Frames done in ``group`` (the done array alone is opened: fast polling)."""
     try:
-        return int(np.asarray(zarr.open_group(str(store), mode="r", use_consolidated=False)[f"{group}/done"][:]).sum())
+        return int(np.asarray(zarr.open_array(str(store / group / "done"), mode="r")[:]).sum())
     except (KeyError, FileNotFoundError, ValueError):
         return 0
 
@@ -60,7 +61,7 @@ def test_sigkill_then_rerun_equals_uninterrupted(setup, tmp_path, group, when):
     p = _cli(store, graph)
     t0 = time.time()
     while _done(store, group) < when and p.poll() is None and time.time() - t0 < 300:
-        time.sleep(0.02)
+        time.sleep(0.005)
     p.send_signal(signal.SIGKILL)
     p.wait()
     assert _done(store, "labels") < FRAMES, "the run finished before it could be killed"
