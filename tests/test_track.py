@@ -157,3 +157,36 @@ def test_lost_body_is_reseeded_from_the_hull(phantom_take, tracked3):
     assert np.linalg.norm(out["pose/joint_position"] - mot[3], axis=1).max() < 0.06
     nxt = st.step(static, model, out, frames[4])  # and it keeps the body
     assert np.linalg.norm(nxt["pose/joint_position"] - mot[4], axis=1).max() < 0.06
+
+
+def test_blocked_labels_match_the_exhaustive_rule(phantom_take, tracked3):
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import labelling as lb
+    from dancestream.stages.track import coarse_with_inverse
+
+    g, _, frames, _ = phantom_take
+    _, static, model, last = tracked3
+    m = BodyModel.from_store(model)
+    idx = lb.occupied_voxels(frames[3]["hull/occupancy"])
+    pts = g.centres(idx)
+    cpts, _, inv = coarse_with_inverse(idx, pts, static.coarse)
+    W, o = m.frames(last["pose/joint_angle"], last["pose/joint_position"][0])
+    full = lb.key_labels(pts, W, o, m.section)
+    assert np.array_equal(lb.key_labels_blocked(pts, inv, cpts, W, o, m.section, n_cand=11), full)
+    assert np.mean(lb.key_labels_blocked(pts, inv, cpts, W, o, m.section, n_cand=2) == full) > 0.98
+
+
+def test_capped_limb_score_does_not_reward_a_swallowing_part(tracked3):
+    from dancestream.model.body import BodyModel
+    from dancestream.stages.reseed import limb_score
+
+    _, _, model, _ = tracked3
+    m = BodyModel.from_store(model)
+    a, c = 4, 5  # left upper arm, forearm
+    lost = m.core_weight.copy()
+    lost[a], lost[c] = 0.2 * m.core_weight[a], 1.6 * m.core_weight[c]  # forearm on the chest
+    good = m.core_weight.copy()
+    good[a], good[c] = 0.9 * m.core_weight[a], 0.9 * m.core_weight[c]
+    assert limb_score(m, lost, a, c) == pytest.approx(0.2 * m.core_weight[a] + m.core_weight[c])
+    assert limb_score(m, good, a, c) > limb_score(m, lost, a, c)
+    assert limb_score(m, lost, a, c, capped=False) == pytest.approx(0.2 * m.core_weight[a] + 1.6 * m.core_weight[c])

@@ -156,6 +156,13 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([a[1] * z - a[2] * y, a[2] * x - a[0] * z, a[0] * y - a[1] * x], axis=-1)
 
 
+def _skew(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrix ``[v]_x`` of one vector (3,) (``kinematics.skew`` without its
+    batch overhead: the fit builds a few hundred per frame)."""
+    x, y, z = float(v[0]), float(v[1]), float(v[2])
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
 def apply_update(angles: np.ndarray, root: np.ndarray, W: np.ndarray, t: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Apply world increments: root translation ``t`` and per-joint world rotations ``delta`` (11, 3)
     about each part's joint (``W`` are the world frames the increments refer to)."""
@@ -379,7 +386,7 @@ def fit_articulated(
                 Ja = np.zeros((3, 3 + 3 * P))
                 Ja[:, 0:3] = np.eye(3)
                 for a in kin.CHAIN[i]:
-                    Ja[:, 3 + 3 * a : 6 + 3 * a] = -kin.skew(x - o[a])
+                    Ja[:, 3 + 3 * a : 6 + 3 * a] = -_skew(x - o[a])
                 if wrist:
                     dv = x - obs
                     dn = max(float(np.linalg.norm(dv)), 1e-6)
@@ -400,7 +407,7 @@ def fit_articulated(
                 Ja = np.zeros((3, 3 + 3 * P))
                 Ja[:, 0:3] = np.eye(3)
                 for a in kin.CHAIN[i]:
-                    Ja[:, 3 + 3 * a : 6 + 3 * a] = -kin.skew(x - o[a])
+                    Ja[:, 3 + 3 * a : 6 + 3 * a] = -_skew(x - o[a])
                 H += wf * Ja.T @ Ja
                 g += wf * Ja.T @ (x - feet[i])
         if lines is not None and params.line_weight > 0:
@@ -420,7 +427,7 @@ def fit_articulated(
                 Ja = np.zeros((3, 3 + 3 * P))
                 Ja[:, 0:3] = np.eye(3)
                 for a in kin.CHAIN[i]:
-                    Ja[:, 3 + 3 * a : 6 + 3 * a] = -kin.skew(x - o[a])
+                    Ja[:, 3 + 3 * a : 6 + 3 * a] = -_skew(x - o[a])
                 Pp = np.eye(3) - np.outer(u, u)
                 Jp = Pp @ Ja
                 H += wl * Jp.T @ Jp

@@ -30,13 +30,8 @@ def bounding_box(occ: np.ndarray) -> tuple[slice, slice, slice] | None:
 def occupied_voxels(occ: np.ndarray) -> np.ndarray:
     """Grid indices ``(N, 3)`` of the True voxels of a dense ``(X, Y, Z)`` array (C order)."""
     occ = np.asarray(occ)
-    bb = bounding_box(occ)
-    if bb is None:
-        return np.zeros((0, 3), dtype=np.int64)
-    sub = occ[bb]
-    flat = np.flatnonzero(sub)
-    idx = np.stack(np.unravel_index(flat, sub.shape), axis=1).astype(np.int64)
-    return idx + np.array([b.start for b in bb], dtype=np.int64)
+    flat = np.flatnonzero(occ)  # one pass over the grid (cheaper than a bounding box first)
+    return np.stack(np.unravel_index(flat, occ.shape), axis=1).astype(np.int64)
 
 
 class Box:
@@ -221,20 +216,24 @@ def key_labels_blocked(
     at its block's centroid (``block_pts`` ``(M, 3)``, ``inv`` ``(N,)`` block of each voxel)."""
     kb = np.stack([shp.section_key(block_pts, W[i], o[i], section[i]) for i in range(len(W))], axis=1)
     cand = np.argsort(kb, axis=1, kind="stable")[:, :n_cand][inv]
-    best = np.full(len(pts), np.inf)
-    lab = cand[:, 0].copy()
-    hit = np.zeros((len(pts), len(W) + 1), dtype=bool)
-    rows = np.arange(len(pts))
-    for c in range(cand.shape[1]):
-        hit[rows, cand[:, c]] = True
+    n = cand.shape[1]
+    # the voxel-candidate pairs grouped by part (radix sort of the small part codes)
+    flat = cand.ravel().astype(np.int16)
+    order = np.argsort(flat, kind="stable")
+    starts = np.searchsorted(flat[order], np.arange(len(W) + 1))
+    key = np.empty(len(flat))
     for i in range(len(W)):
-        sel = np.flatnonzero(hit[:, i])
-        if len(sel) == 0:
-            continue
-        k = shp.section_key(pts[sel], W[i], o[i], section[i])
-        better = k < best[sel]
-        best[sel[better]] = k[better]
-        lab[sel[better]] = i
+        pair = order[starts[i] : starts[i + 1]]
+        if len(pair):
+            key[pair] = shp.section_key(pts[pair // n], W[i], o[i], section[i])
+    key = key.reshape(cand.shape)
+    # the smallest key wins; ties go to the lower part
+    lab = cand[:, 0].copy()
+    best = key[:, 0].copy()
+    for c in range(1, n):
+        better = (key[:, c] < best) | ((key[:, c] == best) & (cand[:, c] < lab))
+        lab[better] = cand[better, c]
+        best[better] = key[better, c]
     return (lab + 1).astype(np.uint8)
 
 

@@ -54,6 +54,15 @@ def limb_reach(model: BodyModel, a: int, c: int, cut: float) -> float:
     return float(r)
 
 
+def limb_score(model: BodyModel, have: np.ndarray, a: int, c: int, capped: bool = True) -> float:
+    """Weight limb ``(a, c)`` explains (``have`` per part); with ``capped`` each part counts at
+    most its frame-0 weight."""
+    h = np.asarray(have, dtype=np.float64)[[a, c]]
+    if capped:
+        h = np.minimum(h, model.core_weight[[a, c]])
+    return float(h.sum())
+
+
 def reseed_limbs(
     model: BodyModel,
     pts: np.ndarray,
@@ -70,6 +79,7 @@ def reseed_limbs(
     max_fits: int = 4,
     hull: HullLookup | None = None,
     lines: np.ndarray | None = None,
+    capped: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
     """Detect limbs whose fit degraded and re-seed them.
 
@@ -82,7 +92,10 @@ def reseed_limbs(
     It is then re-seeded from the points nobody explains within its reach (the direction from
     its joint to their centroid) and from the principal axis of the points currently assigned
     to it (the paper found the PCA of a part's voxels robust), straightened, and re-fitted with
-    only that limb free. A candidate is kept when the limb explains ``gain`` times more weight.
+    only that limb free. A candidate is kept when the limb explains ``gain`` times more weight;
+    with ``capped`` each part counts at most its frame-0 weight (:func:`limb_score`), so a part
+    swallowing its neighbour's points (a forearm lying on the chest) does not pay for the other
+    part being lost.
 
     Returns angles, root, info and a ``(11,)`` uint8 mask of the re-seeded parts.
     """
@@ -131,7 +144,7 @@ def reseed_limbs(
             ev = np.linalg.eigh((q * weight[mine, None]).T @ q)[1][:, -1]
             ctr = np.average(pts[mine], axis=0, weights=weight[mine]) - joint
             cands.append((a, ev if ev @ ctr >= 0 else -ev, True))
-        best = ((have[a] + have[c]) * (0.9 / gain if c in far else 1.0), ang, rt, info)
+        best = (limb_score(model, have, a, c, capped) * (0.9 / gain if c in far else 1.0), ang, rt, info)
         active = np.zeros(P, dtype=bool)
         active[[a, c]] = True
         for turn, d, straight in cands:
@@ -146,8 +159,9 @@ def reseed_limbs(
                 a2[c] = model.rest_angle[c]
             a2, r2, inf2 = fit_articulated(model, pts[sub], weight[sub], a2, r2, anchors, replace(params, n_iter=4), active=active, feet=feet, hull=hull, lines=lines)
             h2 = inlier_weight(inf2["assign"], inf2["dist"], weight[sub], params.cutoff)
-            if h2[a] + h2[c] > gain * best[0]:
-                best = (h2[a] + h2[c], a2, r2, inf2)
+            s2 = limb_score(model, h2, a, c, capped)
+            if s2 > gain * best[0]:
+                best = (s2, a2, r2, inf2)
         if best[1] is not ang:
             _, ang, rt, _ = best
             W, o = model.frames(ang, rt)
