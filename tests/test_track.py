@@ -190,3 +190,30 @@ def test_capped_limb_score_does_not_reward_a_swallowing_part(tracked3):
     assert limb_score(m, lost, a, c) == pytest.approx(0.2 * m.core_weight[a] + m.core_weight[c])
     assert limb_score(m, good, a, c) > limb_score(m, lost, a, c)
     assert limb_score(m, lost, a, c, capped=False) == pytest.approx(0.2 * m.core_weight[a] + 1.6 * m.core_weight[c])
+
+
+def test_sweep_reseeds_a_lost_arm_without_its_own_candidates(phantom_take, tracked3):
+    from dancestream.model import kinematics as kin
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import fitting as ft
+    from dancestream.stages import labelling as lb
+    from dancestream.stages import reseed as rs
+    from dancestream.stages.track import coarse_with_inverse
+
+    g, mot, frames, _ = phantom_take
+    _, static, model, last = tracked3
+    m = BodyModel.from_store(model)
+    idx = lb.occupied_voxels(frames[3]["hull/occupancy"])
+    cpts, cw, _ = coarse_with_inverse(idx, g.centres(idx), static.coarse)
+    ang, root = last["pose/joint_angle"].copy(), last["pose/joint_position"][0]
+    ang[4] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(ang[4]) @ kin.rotvec_to_matrix(np.array([0.0, 2.5, 0.0])))
+    W, o = m.frames(ang, root)
+    part, dist, _ = ft.assign(cpts, W, o, m)
+    info = {"assign": part, "dist": dist}
+    down, out, fwd = rs._sweep_directions(W, o, 4)[:3]
+    assert abs(down @ out) < 1e-9 and abs(np.linalg.norm(fwd) - 1) < 1e-9 and out @ (o[4] - o[1]) > 0
+    # no own candidates (max_fits=0): only the sweep can find the arm again
+    for sweep, found in ((0, False), (6, True)):
+        a2, r2, _, mask = rs.reseed_limbs(m, cpts, cw, ang, root, info, None, static.fit, max_fits=0, sweep=sweep)
+        err = np.linalg.norm(kin.joints_from_frames(*m.frames(a2, r2), m.bone_length) - mot[3], axis=1)
+        assert bool(mask[4]) == found and (err.max() < 0.06) == found

@@ -80,6 +80,8 @@ def reseed_limbs(
     hull: HullLookup | None = None,
     lines: np.ndarray | None = None,
     capped: bool = False,
+    veto: bool = False,
+    sweep: int = 0,
 ) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
     """Detect limbs whose fit degraded and re-seed them.
 
@@ -95,7 +97,14 @@ def reseed_limbs(
     only that limb free. A candidate is kept when the limb explains ``gain`` times more weight;
     with ``capped`` each part counts at most its frame-0 weight (:func:`limb_score`), so a part
     swallowing its neighbour's points (a forearm lying on the chest) does not pay for the other
-    part being lost.
+    part being lost. With ``veto``, a lost limb (a part below ``lost_ratio``) whose hand was
+    seen is first re-fitted from where it is without that hand: a skin region taken for the
+    hand by mistake (cloth, the other hand, the face) drags the wrist away from the limb's
+    voxels, and the limb explaining clearly more without it tells the mistake. With ``sweep``
+    > 0, a lost limb whose own candidates find nothing better also tries up to ``sweep`` (at
+    most 6) straightened starts along the body's axes (down, out, forward, back, up, across),
+    beyond the ``max_fits`` budget: a limb whose voxels another part explains has neither
+    unexplained points nor a principal axis to be re-seeded from.
 
     Returns angles, root, info and a ``(11,)`` uint8 mask of the re-seeded parts.
     """
@@ -117,7 +126,7 @@ def reseed_limbs(
     order = sorted(LIMBS, key=lambda l: min(ratio[l[0]], ratio[l[1]]))
     cut = max(params.cutoff, params.cutoff_start)
     for a, c in order:
-        if fits >= max_fits:
+        if fits >= max_fits and sweep <= 0:  # a lost limb may still be swept
             break
         W, o = model.frames(ang, rt)
         joint, elbow = o[a], o[c]
@@ -131,33 +140,49 @@ def reseed_limbs(
         unexplained = weight[free_c].sum() > unexplained_ratio * model.core_weight[c]
         if min(ratio[a], ratio[c]) >= lost_ratio and c not in far and not unexplained:
             continue
-        cands = []  # (part to turn, direction, straighten the child)
+        cands = []  # (part to turn, direction, straighten the child, without the hand)
+        k_hand = [k for k, i in enumerate(ANCHOR_PART) if i == c]
+        seen = anchors is not None and bool(k_hand) and bool(np.all(np.isfinite(anchors[k_hand[0]])))
+        if veto and seen and min(ratio[a], ratio[c]) < lost_ratio:
+            cands.append((None, None, False, True))
         if c in far:  # try the seen hand first; keep it unless it explains clearly less
-            cands.append((a, far[c] - joint, True))
+            cands.append((a, far[c] - joint, True, False))
         if weight[free_c].sum() > 0:  # the child alone, toward what nobody explains near it
-            cands.append((c, np.average(pts[free_c], axis=0, weights=weight[free_c]) - elbow, False))
+            cands.append((c, np.average(pts[free_c], axis=0, weights=weight[free_c]) - elbow, False, False))
         if weight[free].sum() > 0:
-            cands.append((a, np.average(pts[free], axis=0, weights=weight[free]) - joint, True))
+            cands.append((a, np.average(pts[free], axis=0, weights=weight[free]) - joint, True, False))
         mine = near & ((part == a) | (part == c))
         if mine.sum() >= 4:
             q = pts[mine] - np.average(pts[mine], axis=0, weights=weight[mine])
             ev = np.linalg.eigh((q * weight[mine, None]).T @ q)[1][:, -1]
             ctr = np.average(pts[mine], axis=0, weights=weight[mine]) - joint
-            cands.append((a, ev if ev @ ctr >= 0 else -ev, True))
+            cands.append((a, ev if ev @ ctr >= 0 else -ev, True, False))
+        n_own = len(cands)
+        if sweep > 0 and min(ratio[a], ratio[c]) < lost_ratio:
+            for d in _sweep_directions(W, o, a)[:sweep]:
+                cands.append((a, d, True, False))
         best = (limb_score(model, have, a, c, capped) * (0.9 / gain if c in far else 1.0), ang, rt, info)
         active = np.zeros(P, dtype=bool)
         active[[a, c]] = True
-        for turn, d, straight in cands:
-            nd = np.linalg.norm(d)
-            if nd < 1e-6 or fits >= max_fits:
+        for n_c, (turn, d, straight, unseen) in enumerate(cands):
+            swept = n_c >= n_own
+            if swept and best[1] is not ang:
+                break  # the limb's own candidates found it
+            if (fits >= max_fits and not swept) or (turn is not None and np.linalg.norm(d) < 1e-6):
                 continue
             fits += 1
-            delta = np.zeros((P, 3))
-            delta[turn] = _turn_towards(W[turn][:, 0], d / nd)
-            a2, r2 = apply_update(ang, rt, W, np.zeros(3), delta)
+            a2, r2 = ang.copy(), rt.copy()
+            if turn is not None:
+                delta = np.zeros((P, 3))
+                delta[turn] = _turn_towards(W[turn][:, 0], d / np.linalg.norm(d))
+                a2, r2 = apply_update(ang, rt, W, np.zeros(3), delta)
             if straight:
                 a2[c] = model.rest_angle[c]
-            a2, r2, inf2 = fit_articulated(model, pts[sub], weight[sub], a2, r2, anchors, replace(params, n_iter=4), active=active, feet=feet, hull=hull, lines=lines)
+            anc = anchors
+            if unseen:
+                anc = anchors.copy()
+                anc[k_hand[0]] = np.nan
+            a2, r2, inf2 = fit_articulated(model, pts[sub], weight[sub], a2, r2, anc, replace(params, n_iter=4), active=active, feet=feet, hull=hull, lines=lines)
             h2 = inlier_weight(inf2["assign"], inf2["dist"], weight[sub], params.cutoff)
             s2 = limb_score(model, h2, a, c, capped)
             if s2 > gain * best[0]:
@@ -170,6 +195,18 @@ def reseed_limbs(
             have = inlier_weight(part, dist, weight, params.cutoff)
             out[[a, c]] = 1
     return ang, rt, info, out
+
+
+def _sweep_directions(W: np.ndarray, o: np.ndarray, a: int) -> list[np.ndarray]:
+    """World directions to re-seed limb root ``a`` along: down the body, out (away from the
+    body's centre line at the joint), forward, back, up, across."""
+    down = W[1][:, 0]  # the Body's bone runs from the neck down the trunk
+    out = o[a] - o[1]
+    out = out - down * float(out @ down)
+    n = float(np.linalg.norm(out))
+    out = W[1][:, 1] if n < 1e-6 else out / n
+    fwd = np.cross(down, out)
+    return [down, out, fwd, -fwd, -down, -out]
 
 
 def hull_seeds(model: BodyModel, pts: np.ndarray, weight: np.ndarray, angles: np.ndarray, n_yaw: int = 8) -> list[tuple[np.ndarray, np.ndarray]]:

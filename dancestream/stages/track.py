@@ -74,6 +74,10 @@ class TrackerStatic:
     reacquire: bool = False
     feet: bool = True
     skin_model: bool = False
+    anchor_veto: bool = False
+    limb_capped: bool = False
+    limb_unexplained: float = 0.5
+    limb_sweep: int = 0
 
 
 SKIN_VALUES = int(np.prod(sk.BINS)) + 9  # length of skin.SkinModel.to_array()
@@ -204,6 +208,19 @@ class EllipsoidTracker(FoldStage):
         default: it finds the anchors far more often (98-100% vs 65-79% of frames) but the fit's
         anchor weights are not tuned for it yet (300-frame plain seed 5: 28 -> 21 failure frames;
         seed 7: 43 -> 123).
+    anchor_veto : bool
+        Re-fit a lost limb without its hand anchor too (a skin region wrongly taken for the
+        hand drags the arm off its voxels): :func:`~dancestream.stages.reseed.reseed_limbs`.
+    limb_capped : bool
+        Limb re-seeds score each part's explained weight at most at its frame-0 weight.
+    limb_unexplained : float
+        Unexplained hull weight near a forearm (share of its frame-0 weight) that makes its limb
+        a re-seed candidate (``unexplained_ratio`` of :func:`~dancestream.stages.reseed.reseed_limbs`);
+        0.5 (0.3 before): at 0.3 healthy arms (both parts explaining 80-110% of their frame-0
+        weight) triggered 3-4 futile re-seed fits in over half the frames of plain takes, the
+        accepted re-seeds all came with more than 0.5 or a part below ``lost_ratio``.
+    limb_sweep : int
+        Straightened starts along the body's axes tried for a lost limb (``sweep``).
     feet : bool
         Use the feet (the two blobs near the floor) as anchors of the shins.
     reacquire : bool
@@ -255,7 +272,9 @@ class EllipsoidTracker(FoldStage):
         coarse = self.params.get("coarse") or max(1, int(round(0.04 / ctx.grid.voxel)))
         return TrackerStatic(ctx.grid, j0, mode, bool(self.params.get("recover", True)), fit, int(coarse),
                              float(self.params.get("velocity", 0.6)), bool(self.params.get("reacquire", False)),
-                             bool(self.params.get("feet", True)), bool(self.params.get("skin_model", False)))
+                             bool(self.params.get("feet", True)), bool(self.params.get("skin_model", False)),
+                             bool(self.params.get("anchor_veto", False)), bool(self.params.get("limb_capped", False)),
+                             float(self.params.get("limb_unexplained", 0.5)), int(self.params.get("limb_sweep", 0)))
 
     # ------------------------------------------------------------------------------------ frame 0
     def init(self, static: TrackerStatic, inputs: dict[str, np.ndarray]) -> tuple[dict, dict]:
@@ -413,7 +432,9 @@ class EllipsoidTracker(FoldStage):
         if not np.all(np.asarray(prev["pose/reseeded"]) == 1):  # at most every other frame
             ang, root, info, whole = rs.reseed_body(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
                                                     skin=lambda W, o: skin_agreement(m, W, o, regions), seed_angles=ang0)
-        ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw)
+        ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
+                                                    capped=static.limb_capped, veto=static.anchor_veto,
+                                                    unexplained_ratio=static.limb_unexplained, sweep=static.limb_sweep)
         if whole:
             reseeded[:] = 1
         vel = velocities(ang1, root1, ang, root)
