@@ -29,15 +29,22 @@ class HullLookup:
     lo: np.ndarray  # world position of the box's voxel (0, 0, 0) centre
     voxel: float
     occupied: np.ndarray  # dense bool box
-    tree: cKDTree
     pts: np.ndarray
+    _tree: cKDTree | None = None
 
     @classmethod
     def build(cls, idx: np.ndarray, grid, pts: np.ndarray) -> "HullLookup":
         lo = idx.min(axis=0)
         occ = np.zeros(tuple(idx.max(axis=0) - lo + 1), dtype=bool)
         occ[idx[:, 0] - lo[0], idx[:, 1] - lo[1], idx[:, 2] - lo[2]] = True
-        return cls(grid.centres(lo[None])[0], float(grid.voxel), occ, cKDTree(pts), pts)
+        return cls(grid.centres(lo[None])[0], float(grid.voxel), occ, pts)
+
+    @property
+    def tree(self) -> cKDTree:
+        """KD-tree of the hull points, built on first use (only the inside term queries it)."""
+        if self._tree is None:
+            self._tree = cKDTree(self.pts)
+        return self._tree
 
     def inside(self, x: np.ndarray) -> np.ndarray:
         """Whether world points ``(N, 3)`` fall in occupied voxels."""

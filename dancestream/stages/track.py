@@ -78,6 +78,7 @@ class TrackerStatic:
     limb_capped: bool = False
     limb_unexplained: float = 0.5
     limb_sweep: int = 0
+    anchor_gate: tuple = ()  # overrides of skin.track_robust (gate, sigma_dist, sigma_size, sigma_colour, max_cost)
 
 
 SKIN_VALUES = int(np.prod(sk.BINS)) + 9  # length of skin.SkinModel.to_array()
@@ -221,6 +222,8 @@ class EllipsoidTracker(FoldStage):
         accepted re-seeds all came with more than 0.5 or a part below ``lost_ratio``.
     limb_sweep : int
         Straightened starts along the body's axes tried for a lost limb (``sweep``).
+    anchor_gate : dict
+        Overrides of :func:`~dancestream.stages.skin.track_robust`'s gate and scales.
     feet : bool
         Use the feet (the two blobs near the floor) as anchors of the shins.
     reacquire : bool
@@ -274,7 +277,8 @@ class EllipsoidTracker(FoldStage):
                              float(self.params.get("velocity", 0.6)), bool(self.params.get("reacquire", False)),
                              bool(self.params.get("feet", True)), bool(self.params.get("skin_model", False)),
                              bool(self.params.get("anchor_veto", False)), bool(self.params.get("limb_capped", False)),
-                             float(self.params.get("limb_unexplained", 0.5)), int(self.params.get("limb_sweep", 0)))
+                             float(self.params.get("limb_unexplained", 0.5)), int(self.params.get("limb_sweep", 0)),
+                             tuple(sorted(dict(self.params.get("anchor_gate", {})).items())))
 
     # ------------------------------------------------------------------------------------ frame 0
     def init(self, static: TrackerStatic, inputs: dict[str, np.ndarray]) -> tuple[dict, dict]:
@@ -394,7 +398,7 @@ class EllipsoidTracker(FoldStage):
         regions = sk.skin_regions(inputs["colour/surface"], inputs["colour/rgb"], grid, occupied=idx, model=skm, near=None if skm is None else predicted)
         size0 = np.array([m.skin_size[i] for i in ANCHOR_PART])
         colour0 = np.array([m.skin_colour[i] for i in ANCHOR_PART])
-        pick = sk.track_robust(regions, predicted, size0, colour0)
+        pick = sk.track_robust(regions, predicted, size0, colour0, **dict(static.anchor_gate))
         if static.reacquire and np.any(pick < 0):
             # a hand lost by the gate is searched within the arm's reach of its shoulder, by
             # size and colour only (strict: skin-like cloth makes false hands)
