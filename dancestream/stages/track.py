@@ -208,7 +208,9 @@ class EllipsoidTracker(FoldStage):
         predicted positions only (recover=True); else the fixed YCrCb box everywhere. Off by
         default: it finds the anchors far more often (98-100% vs 65-79% of frames) but the fit's
         anchor weights are not tuned for it yet (300-frame plain seed 5: 28 -> 21 failure frames;
-        seed 7: 43 -> 123).
+        seed 7: 43 -> 123). With ``fit={"anchor_weight": 0.01}, limb_capped=True`` (300-frame
+        plain takes, failure frames, default -> skin): tuning seeds 31 / 32: 0 -> 14, 121 -> 14;
+        validation seeds 5 / 7: 28 -> 24, 43 -> 88 (seed 7 loses both arms for frames 100-140).
     anchor_veto : bool
         Re-fit a lost limb without its hand anchor too (a skin region wrongly taken for the
         hand drags the arm off its voxels): :func:`~dancestream.stages.reseed.reseed_limbs`.
