@@ -157,3 +157,43 @@ def test_lost_body_is_reseeded_from_the_hull(phantom_take, tracked3):
     assert np.linalg.norm(out["pose/joint_position"] - mot[3], axis=1).max() < 0.06
     nxt = st.step(static, model, out, frames[4])  # and it keeps the body
     assert np.linalg.norm(nxt["pose/joint_position"] - mot[4], axis=1).max() < 0.06
+
+
+def test_loose_clothes_reseed_limbs_from_feet_and_hull_only(phantom_take):
+    """In loose clothes a limb is re-seeded only on what the cloth cannot fake: a leg thrown
+    off comes back to the foot seen near the floor, an arm to the hull it lies outside of; with
+    neither (no feet, no hull) nothing is re-seeded, whatever the weight the limbs explain."""
+    from dancestream.model import kinematics as kin
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import reseed as rs
+
+    g, mot, frames, _ = phantom_take
+    ctx = _context(g, mot[0], N_FRAMES)
+    _, model, outs = drive(EllipsoidTracker(), ctx, frames[:3])
+    m = BodyModel.from_store(model)
+    assert not rs.loose_limbs(m, 1.6)  # the capsule body wears nothing loose
+    assert rs.loose_limbs(m, 0.5) == set(rs.LIMBS)
+    st = EllipsoidTracker(loose_ratio=0.5)  # every limb taken as loosely clothed
+    static = st.setup(ctx)
+    prev = dict(outs[-1])
+    a = prev["pose/joint_angle"].copy()
+    turn = kin.rotvec_to_matrix(np.array([0.0, 1.4, 0.0]))
+    for i in (7, 4):  # R-Thigh and L-UpperArm thrown 80 degrees off
+        a[i] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(a[i]) @ turn)
+    prev["pose/joint_angle"] = a
+    out = st.step(static, model, prev, frames[3])
+    assert np.all(out["pose/reseeded"][[4, 5, 7, 8]] == 1)
+    assert np.linalg.norm(out["pose/joint_position"] - mot[3], axis=1).max() < 0.06
+    # the same lost limbs, told by nothing bare: left alone in loose clothes, re-seeded in tight ones
+    from dancestream.stages import fitting as ft
+    from dancestream.stages.track import coarse_with_inverse
+
+    idx = np.argwhere(frames[3]["hull/occupancy"])
+    cp, cw, _ = coarse_with_inverse(idx, g.centres(idx), static.coarse)
+    root = prev["pose/joint_position"][0]
+    W, o = m.frames(a, root)
+    part, dist, _ = ft.assign(cp, W, o, m)
+    info = {"assign": part, "dist": dist}
+    *_, loose = rs.reseed_limbs(m, cp, cw, a, root, info, None, static.fit, loose_ratio=0.5)
+    *_, tight = rs.reseed_limbs(m, cp, cw, a, root, info, None, static.fit)
+    assert not loose.any() and tight[[4, 5]].all()

@@ -70,6 +70,11 @@ def reseed_limbs(
     max_fits: int = 4,
     hull: HullLookup | None = None,
     lines: np.ndarray | None = None,
+    feet_seen: np.ndarray | None = None,
+    loose_ratio: float = 0.0,
+    far_foot: float = 0.15,
+    loose_keep: float = 0.6,
+    loose_outside: float = 0.3,
 ) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
     """Detect limbs whose fit degraded and re-seed them.
 
@@ -84,9 +89,18 @@ def reseed_limbs(
     to it (the paper found the PCA of a part's voxels robust), straightened, and re-fitted with
     only that limb free. A candidate is kept when the limb explains ``gain`` times more weight.
 
+    With ``loose_ratio`` > 0, a limb in loose clothes (:func:`loose_limbs`) is re-seeded only on
+    what is bare, from that alone: its hand, or its foot (``feet_seen`` (11, 3): the feet seen
+    near the floor matched to the shins without a gate) seen more than ``far_foot`` m away from
+    the model's, or when more than ``loose_outside`` of a part's centre line lies outside the hull; not on the weight it explains (the
+    cloth's points mislead those tests); the
+    candidate turned toward a seen foot is fitted to it and kept when the foot lands within
+    ``far_foot`` of it and the limb explains at least ``loose_keep`` of its current weight.
+
     Returns angles, root, info and a ``(11,)`` uint8 mask of the re-seeded parts.
     """
     ang, rt = angles.copy(), root.copy()
+    loose = loose_limbs(model, loose_ratio) if loose_ratio > 0 else set()
     part, dist = info["assign"], info["dist"]
     have = inlier_weight(part, dist, weight, params.cutoff)
     ratio = have / np.maximum(model.core_weight, 1e-9)
@@ -100,6 +114,17 @@ def reseed_limbs(
                 hand = np.linalg.norm(model.skin_offset[i] - np.array([model.bone_length[i], 0, 0]))
                 if np.linalg.norm(anchors[k] - wrist) > hand + 0.12:
                     far[int(i)] = anchors[k]
+    seen_foot = set()
+    if feet_seen is not None:
+        for i in {c for _, c in loose}:
+            if np.all(np.isfinite(feet_seen[i])) and np.all(np.isfinite(model.foot_anchor[i])):
+                seen_foot.add(i)
+                if np.linalg.norm(o[i] + W[i] @ model.foot_anchor[i] - feet_seen[i]) > far_foot:
+                    far[i] = feet_seen[i]
+    outside = set()
+    if loose and hull is not None:
+        share = outside_share(model, W, o, hull)
+        outside = {(a, c) for a, c in loose if max(share[a], share[c]) > loose_outside}
     fits = 0
     order = sorted(LIMBS, key=lambda l: min(ratio[l[0]], ratio[l[1]]))
     cut = max(params.cutoff, params.cutoff_start)
@@ -116,7 +141,10 @@ def reseed_limbs(
         near_c = np.linalg.norm(pts - elbow, axis=1) < model.section[c, 1]
         free_c = near_c & (dist > params.cutoff)
         unexplained = weight[free_c].sum() > unexplained_ratio * model.core_weight[c]
-        if min(ratio[a], ratio[c]) >= lost_ratio and c not in far and not unexplained:
+        if (a, c) in loose:  # in loose clothes only what is bare (hand, foot) tells a lost limb,
+            if c not in far and not (a, c) in outside:  # or the limb lying outside the hull
+                continue
+        elif min(ratio[a], ratio[c]) >= lost_ratio and c not in far and not unexplained:
             continue
         cands = []  # (part to turn, direction, straighten the child)
         if c in far:  # try the seen hand first; keep it unless it explains clearly less
@@ -131,7 +159,11 @@ def reseed_limbs(
             ev = np.linalg.eigh((q * weight[mine, None]).T @ q)[1][:, -1]
             ctr = np.average(pts[mine], axis=0, weights=weight[mine]) - joint
             cands.append((a, ev if ev @ ctr >= 0 else -ev, True))
+        if (a, c) in loose and c in far:
+            cands = cands[:1]
         best = ((have[a] + have[c]) * (0.9 / gain if c in far else 1.0), ang, rt, info)
+        if (a, c) in loose and c in far:  # what is bare decides; the cloth may prefer the wrong pose
+            best = ((have[a] + have[c]) * loose_keep / gain, ang, rt, info)
         active = np.zeros(P, dtype=bool)
         active[[a, c]] = True
         for turn, d, straight in cands:
@@ -144,8 +176,16 @@ def reseed_limbs(
             a2, r2 = apply_update(ang, rt, W, np.zeros(3), delta)
             if straight:
                 a2[c] = model.rest_angle[c]
-            a2, r2, inf2 = fit_articulated(model, pts[sub], weight[sub], a2, r2, anchors, replace(params, n_iter=4), active=active, feet=feet, hull=hull, lines=lines)
+            feet2 = feet
+            if c in far and c in seen_foot:  # fitted to the foot that told the lost leg
+                feet2 = np.full((P, 3), np.nan) if feet is None else feet.copy()
+                feet2[c] = feet_seen[c]
+            a2, r2, inf2 = fit_articulated(model, pts[sub], weight[sub], a2, r2, anchors, replace(params, n_iter=4), active=active, feet=feet2, hull=hull, lines=lines)
             h2 = inlier_weight(inf2["assign"], inf2["dist"], weight[sub], params.cutoff)
+            if c in seen_foot and c in far:  # the foot must land where it is seen
+                W2, o2 = model.frames(a2, r2)
+                if np.linalg.norm(o2[c] + W2[c] @ model.foot_anchor[c] - feet_seen[c]) > far_foot:
+                    continue
             if h2[a] + h2[c] > gain * best[0]:
                 best = (h2[a] + h2[c], a2, r2, inf2)
         if best[1] is not ang:
@@ -156,6 +196,13 @@ def reseed_limbs(
             have = inlier_weight(part, dist, weight, params.cutoff)
             out[[a, c]] = 1
     return ang, rt, info, out
+
+
+def loose_limbs(model: BodyModel, ratio: float) -> set[tuple[int, int]]:
+    """Limbs in loose clothes: one of its parts' frame-0 labelling section (fitted to all its
+    voxels, garment included) is more than ``ratio`` times wider than its core (the body)."""
+    wide = model.section[:, 4] > ratio * model.core[:, 4]
+    return {(a, c) for a, c in LIMBS if wide[a] or wide[c]}
 
 
 def hull_seeds(model: BodyModel, pts: np.ndarray, weight: np.ndarray, angles: np.ndarray, n_yaw: int = 8) -> list[tuple[np.ndarray, np.ndarray]]:

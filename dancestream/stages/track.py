@@ -42,6 +42,7 @@ from dancestream.stages import labelling as lb
 from dancestream.stages import skin as sk
 
 P = len(PARTS)
+_TRUNK = (0, 1, 6)  # Head, Body, Waist
 _POOL: Any = None
 
 
@@ -74,7 +75,16 @@ class TrackerStatic:
     reacquire: bool = False
     feet: bool = True
     skin_model: bool = False
+    loose_ratio: float = 0.0  # 0: off
+    velocity_torso: float | None = None  # damping of the head's, body's and waist's prediction (None: velocity)
+    loose_fit: dict | None = None  # FitParams overrides for takes in loose clothes
+    loose_velocity: float | None = None  # velocity_torso for takes in loose clothes
 
+
+#: Loose-clothes mode (see ``EllipsoidTracker``): section/core width ratio, fit overrides, torso velocity.
+LOOSE_RATIO = 1.6
+LOOSE_FIT = {"inside_weight": 0.02}
+LOOSE_VELOCITY = 0.9
 
 SKIN_VALUES = int(np.prod(sk.BINS)) + 9  # length of skin.SkinModel.to_array()
 
@@ -255,7 +265,10 @@ class EllipsoidTracker(FoldStage):
         coarse = self.params.get("coarse") or max(1, int(round(0.04 / ctx.grid.voxel)))
         return TrackerStatic(ctx.grid, j0, mode, bool(self.params.get("recover", True)), fit, int(coarse),
                              float(self.params.get("velocity", 0.6)), bool(self.params.get("reacquire", False)),
-                             bool(self.params.get("feet", True)), bool(self.params.get("skin_model", False)))
+                             bool(self.params.get("feet", True)), bool(self.params.get("skin_model", False)),
+                             float(self.params.get("loose_ratio", LOOSE_RATIO)),
+                             None if self.params.get("velocity_torso") is None else float(self.params["velocity_torso"]),
+                             dict(self.params.get("loose_fit", LOOSE_FIT)), float(self.params.get("loose_velocity", LOOSE_VELOCITY)))
 
     # ------------------------------------------------------------------------------------ frame 0
     def init(self, static: TrackerStatic, inputs: dict[str, np.ndarray]) -> tuple[dict, dict]:
@@ -358,15 +371,22 @@ class EllipsoidTracker(FoldStage):
         }
 
     def _step_recover(self, static: TrackerStatic, m: BodyModel, prev: dict, inputs: dict, skm: "sk.SkinModel | None" = None) -> dict:
+        if static.loose_ratio > 0 and rs.loose_limbs(m, static.loose_ratio):
+            # loose clothes (seen in the frame-0 model): the hull's torso is round and its limbs
+            # are cloth, so follow turns with less damping and keep the model inside the hull
+            static = replace(static, fit=replace(static.fit, **(static.loose_fit or {})),
+                             velocity_torso=static.velocity_torso if static.loose_velocity is None else static.loose_velocity)
         grid = static.grid
         idx, pts = _frame_inputs(grid, inputs)
         box = lb.Box(idx)
         ang1 = np.asarray(prev["pose/joint_angle"], dtype=np.float64)
         root1 = np.asarray(prev["pose/joint_position"], dtype=np.float64)[0]
         # constant-velocity prediction (damped): the fit starts there and its prior is centred there
-        k = static.velocity
+        k = np.full((P, 1), static.velocity)
+        kt = static.velocity if static.velocity_torso is None else static.velocity_torso
+        k[list(_TRUNK)] = kt
         ang0 = kin.matrix_to_rotvec(kin.rotvec_to_matrix(ang1) @ kin.rotvec_to_matrix(k * np.asarray(prev["pose/angle_velocity"])))
-        root0 = root1 + k * np.asarray(prev["pose/root_velocity"])
+        root0 = root1 + kt * np.asarray(prev["pose/root_velocity"])
         W0, o0 = m.frames(ang0, root0)
         # skin anchors: gate around the predicted positions, score size and colour
         predicted = anchor_positions(m, W0, o0)
@@ -413,7 +433,9 @@ class EllipsoidTracker(FoldStage):
         if not np.all(np.asarray(prev["pose/reseeded"]) == 1):  # at most every other frame
             ang, root, info, whole = rs.reseed_body(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
                                                     skin=lambda W, o: skin_agreement(m, W, o, regions), seed_angles=ang0)
-        ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw)
+        seen = ini.feet_observed(pts, idx, m, W0, o0, gate=np.inf) if static.feet and static.loose_ratio > 0 else None
+        ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
+                                                    feet_seen=seen, loose_ratio=static.loose_ratio)
         if whole:
             reseeded[:] = 1
         vel = velocities(ang1, root1, ang, root)
