@@ -159,7 +159,7 @@ def test_lost_body_is_reseeded_from_the_hull(phantom_take, tracked3):
     assert np.linalg.norm(nxt["pose/joint_position"] - mot[4], axis=1).max() < 0.06
 
 
-def test_loose_clothes_reseed_limbs_from_feet_and_hull_only(phantom_take):
+def test_loose_clothes_reseed_limbs_from_feet_and_hull_only(phantom_take, tracked3):
     """In loose clothes a limb is re-seeded only on what the cloth cannot fake: a leg thrown
     off comes back to the foot seen near the floor, an arm to the hull it lies outside of; with
     neither (no feet, no hull) nothing is re-seeded, whatever the weight the limbs explain."""
@@ -169,13 +169,13 @@ def test_loose_clothes_reseed_limbs_from_feet_and_hull_only(phantom_take):
 
     g, mot, frames, _ = phantom_take
     ctx = _context(g, mot[0], N_FRAMES)
-    _, model, outs = drive(EllipsoidTracker(), ctx, frames[:3])
+    _, _, model, last = tracked3
     m = BodyModel.from_store(model)
     assert not rs.loose_limbs(m, 1.6)  # the capsule body wears nothing loose
     assert rs.loose_limbs(m, 0.5) == set(rs.LIMBS)
     st = EllipsoidTracker(loose_ratio=0.5)  # every limb taken as loosely clothed
     static = st.setup(ctx)
-    prev = dict(outs[-1])
+    prev = dict(last)
     a = prev["pose/joint_angle"].copy()
     turn = kin.rotvec_to_matrix(np.array([0.0, 1.4, 0.0]))
     for i in (7, 4):  # R-Thigh and L-UpperArm thrown 80 degrees off

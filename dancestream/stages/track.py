@@ -221,6 +221,18 @@ class EllipsoidTracker(FoldStage):
         default: skin-coloured cloth is then taken for hands too often.
     fit : dict
         Overrides of :class:`dancestream.stages.fitting.FitParams`.
+    velocity_torso : float, optional
+        Damping of the head's, body's and waist's (and the root's) prediction; default
+        ``velocity``.
+    loose_ratio : float
+        Loose-clothes mode when a limb's frame-0 labelling section (all its voxels, garment
+        included) is more than ``loose_ratio`` (default 1.6; 0: never) times wider than its core
+        (:func:`dancestream.stages.reseed.loose_limbs`; plain takes stay below 1.3): the torso
+        is predicted with ``loose_velocity`` (default 0.9: under a robe the hull's torso is round
+        and a spin is only followed by its momentum and the face), the fit uses ``loose_fit``
+        (default ``{"inside_weight": 0.02}``: the model stays inside the hull), and limbs are
+        re-seeded only on what the cloth cannot fake: a hand or a foot seen away from the
+        model's, or a centre line outside the hull. Use it with ``skin_model=True`` (the face).
     """
 
     name = "track.ellipsoids"
