@@ -42,6 +42,7 @@ from dancestream.stages import labelling as lb
 from dancestream.stages import skin as sk
 
 P = len(PARTS)
+_TRUNK = (0, 1, 6)  # Head, Body, Waist
 _POOL: Any = None
 
 
@@ -79,7 +80,16 @@ class TrackerStatic:
     limb_unexplained: float = 0.5
     limb_sweep: int = 0
     anchor_gate: tuple = ()  # overrides of skin.track_robust (gate, sigma_dist, sigma_size, sigma_colour, max_cost)
+    loose_ratio: float = 0.0  # 0: off
+    velocity_torso: float | None = None  # damping of the head's, body's and waist's prediction (None: velocity)
+    loose_fit: dict | None = None  # FitParams overrides for takes in loose clothes
+    loose_velocity: float | None = None  # velocity_torso for takes in loose clothes
 
+
+#: Loose-clothes mode (see ``EllipsoidTracker``): section/core width ratio, fit overrides, torso velocity.
+LOOSE_RATIO = 1.6
+LOOSE_FIT = {"inside_weight": 0.02}
+LOOSE_VELOCITY = 0.9
 
 SKIN_VALUES = int(np.prod(sk.BINS)) + 9  # length of skin.SkinModel.to_array()
 
@@ -233,6 +243,18 @@ class EllipsoidTracker(FoldStage):
         default: skin-coloured cloth is then taken for hands too often.
     fit : dict
         Overrides of :class:`dancestream.stages.fitting.FitParams`.
+    velocity_torso : float, optional
+        Damping of the head's, body's and waist's (and the root's) prediction; default
+        ``velocity``.
+    loose_ratio : float
+        Loose-clothes mode when a limb's frame-0 labelling section (all its voxels, garment
+        included) is more than ``loose_ratio`` (default 1.6; 0: never) times wider than its core
+        (:func:`dancestream.stages.reseed.loose_limbs`; plain takes stay below 1.3): the torso
+        is predicted with ``loose_velocity`` (default 0.9: under a robe the hull's torso is round
+        and a spin is only followed by its momentum and the face), the fit uses ``loose_fit``
+        (default ``{"inside_weight": 0.02}``: the model stays inside the hull), and limbs are
+        re-seeded only on what the cloth cannot fake: a hand or a foot seen away from the
+        model's, or a centre line outside the hull. Use it with ``skin_model=True`` (the face).
     """
 
     name = "track.ellipsoids"
@@ -280,7 +302,10 @@ class EllipsoidTracker(FoldStage):
                              bool(self.params.get("feet", True)), bool(self.params.get("skin_model", False)),
                              bool(self.params.get("anchor_veto", False)), bool(self.params.get("limb_capped", False)),
                              float(self.params.get("limb_unexplained", 0.5)), int(self.params.get("limb_sweep", 0)),
-                             tuple(sorted(dict(self.params.get("anchor_gate", {})).items())))
+                             tuple(sorted(dict(self.params.get("anchor_gate", {})).items())),
+                             float(self.params.get("loose_ratio", LOOSE_RATIO)),
+                             None if self.params.get("velocity_torso") is None else float(self.params["velocity_torso"]),
+                             dict(self.params.get("loose_fit", LOOSE_FIT)), float(self.params.get("loose_velocity", LOOSE_VELOCITY)))
 
     # ------------------------------------------------------------------------------------ frame 0
     def init(self, static: TrackerStatic, inputs: dict[str, np.ndarray]) -> tuple[dict, dict]:
@@ -383,15 +408,22 @@ class EllipsoidTracker(FoldStage):
         }
 
     def _step_recover(self, static: TrackerStatic, m: BodyModel, prev: dict, inputs: dict, skm: "sk.SkinModel | None" = None) -> dict:
+        if static.loose_ratio > 0 and rs.loose_limbs(m, static.loose_ratio):
+            # loose clothes (seen in the frame-0 model): the hull's torso is round and its limbs
+            # are cloth, so follow turns with less damping and keep the model inside the hull
+            static = replace(static, fit=replace(static.fit, **(static.loose_fit or {})),
+                             velocity_torso=static.velocity_torso if static.loose_velocity is None else static.loose_velocity)
         grid = static.grid
         idx, pts = _frame_inputs(grid, inputs)
         box = lb.Box(idx)
         ang1 = np.asarray(prev["pose/joint_angle"], dtype=np.float64)
         root1 = np.asarray(prev["pose/joint_position"], dtype=np.float64)[0]
         # constant-velocity prediction (damped): the fit starts there and its prior is centred there
-        k = static.velocity
+        k = np.full((P, 1), static.velocity)
+        kt = static.velocity if static.velocity_torso is None else static.velocity_torso
+        k[list(_TRUNK)] = kt
         ang0 = kin.matrix_to_rotvec(kin.rotvec_to_matrix(ang1) @ kin.rotvec_to_matrix(k * np.asarray(prev["pose/angle_velocity"])))
-        root0 = root1 + k * np.asarray(prev["pose/root_velocity"])
+        root0 = root1 + kt * np.asarray(prev["pose/root_velocity"])
         W0, o0 = m.frames(ang0, root0)
         # skin anchors: gate around the predicted positions, score size and colour
         predicted = anchor_positions(m, W0, o0)
@@ -438,9 +470,11 @@ class EllipsoidTracker(FoldStage):
         if not np.all(np.asarray(prev["pose/reseeded"]) == 1):  # at most every other frame
             ang, root, info, whole = rs.reseed_body(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
                                                     skin=lambda W, o: skin_agreement(m, W, o, regions), seed_angles=ang0)
+        seen = ini.feet_observed(pts, idx, m, W0, o0, gate=np.inf) if static.feet and static.loose_ratio > 0 else None
         ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
                                                     capped=static.limb_capped, veto=static.anchor_veto,
-                                                    unexplained_ratio=static.limb_unexplained, sweep=static.limb_sweep)
+                                                    unexplained_ratio=static.limb_unexplained, sweep=static.limb_sweep,
+                                                    feet_seen=seen, loose_ratio=static.loose_ratio)
         if whole:
             reseeded[:] = 1
         vel = velocities(ang1, root1, ang, root)
