@@ -259,7 +259,7 @@ class EllipsoidTracker(FoldStage):
 
     name = "track.ellipsoids"
     inputs = ("hull/occupancy", "colour/rgb", "colour/surface")
-    version = "1"
+    version = "2"  # 2: limb re-seed trigger 0.5, loose-clothes mode
 
     def outputs(self, ctx: Context) -> dict[str, Var]:
         lab = dict(label_attrs())
