@@ -408,7 +408,8 @@ class EllipsoidTracker(FoldStage):
         }
 
     def _step_recover(self, static: TrackerStatic, m: BodyModel, prev: dict, inputs: dict, skm: "sk.SkinModel | None" = None) -> dict:
-        if static.loose_ratio > 0 and rs.loose_limbs(m, static.loose_ratio):
+        loose = static.loose_ratio > 0 and bool(rs.loose_limbs(m, static.loose_ratio))
+        if loose:
             # loose clothes (seen in the frame-0 model): the hull's torso is round and its limbs
             # are cloth, so follow turns with less damping and keep the model inside the hull
             static = replace(static, fit=replace(static.fit, **(static.loose_fit or {})),
@@ -470,7 +471,7 @@ class EllipsoidTracker(FoldStage):
         if not np.all(np.asarray(prev["pose/reseeded"]) == 1):  # at most every other frame
             ang, root, info, whole = rs.reseed_body(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
                                                     skin=lambda W, o: skin_agreement(m, W, o, regions), seed_angles=ang0)
-        seen = ini.feet_observed(pts, idx, m, W0, o0, gate=np.inf) if static.feet and static.loose_ratio > 0 else None
+        seen = ini.feet_observed(pts, idx, m, W0, o0, gate=np.inf) if static.feet and loose else None  # only loose limbs use it
         ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
                                                     capped=static.limb_capped, veto=static.anchor_veto,
                                                     unexplained_ratio=static.limb_unexplained, sweep=static.limb_sweep,
