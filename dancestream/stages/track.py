@@ -297,15 +297,17 @@ class EllipsoidTracker(FoldStage):
         j0 = None if ctx.joints_t0 is None else ini.joints_array(ctx.joints_t0)
         fit = replace(ft.FitParams(), **dict(self.params.get("fit", {})))
         coarse = self.params.get("coarse") or max(1, int(round(0.04 / ctx.grid.voxel)))
-        return TrackerStatic(ctx.grid, j0, mode, bool(self.params.get("recover", True)), fit, int(coarse),
-                             float(self.params.get("velocity", 0.6)), bool(self.params.get("reacquire", False)),
-                             bool(self.params.get("feet", True)), bool(self.params.get("skin_model", False)),
-                             bool(self.params.get("anchor_veto", False)), bool(self.params.get("limb_capped", False)),
-                             float(self.params.get("limb_unexplained", 0.5)), int(self.params.get("limb_sweep", 0)),
-                             tuple(sorted(dict(self.params.get("anchor_gate", {})).items())),
-                             float(self.params.get("loose_ratio", LOOSE_RATIO)),
-                             None if self.params.get("velocity_torso") is None else float(self.params["velocity_torso"]),
-                             dict(self.params.get("loose_fit", LOOSE_FIT)), float(self.params.get("loose_velocity", LOOSE_VELOCITY)))
+        g = self.params.get
+        return TrackerStatic(
+            grid=ctx.grid, joints_t0=j0, init=mode, recover=bool(g("recover", True)), fit=fit, coarse=int(coarse),
+            velocity=float(g("velocity", 0.6)), reacquire=bool(g("reacquire", False)), feet=bool(g("feet", True)),
+            skin_model=bool(g("skin_model", False)), anchor_veto=bool(g("anchor_veto", False)),
+            limb_capped=bool(g("limb_capped", False)), limb_unexplained=float(g("limb_unexplained", 0.5)),
+            limb_sweep=int(g("limb_sweep", 0)), anchor_gate=tuple(sorted(dict(g("anchor_gate", {})).items())),
+            loose_ratio=float(g("loose_ratio", LOOSE_RATIO)),
+            velocity_torso=None if g("velocity_torso") is None else float(g("velocity_torso")),
+            loose_fit=dict(g("loose_fit", LOOSE_FIT)), loose_velocity=float(g("loose_velocity", LOOSE_VELOCITY)),
+        )
 
     # ------------------------------------------------------------------------------------ frame 0
     def init(self, static: TrackerStatic, inputs: dict[str, np.ndarray]) -> tuple[dict, dict]:
