@@ -54,23 +54,22 @@ class Frame:
     def shape(self) -> tuple[int, int]:
         return self.cameras * (self.height + 2), self.width + 2
 
-    def pixel(self, cam: int, row: np.ndarray, col: np.ndarray) -> np.ndarray:
-        """Flat index (int32) of lookup pixels ``(row, col)`` of camera ``cam`` in the stacked image."""
+    def _flat(self, cam: int, row: np.ndarray, col: np.ndarray, cols: int) -> np.ndarray:
+        """Flat index (int32) of ``(row, col)`` of camera ``cam``'s bordered tile in a stack ``cols`` wide."""
         out = row.astype(np.int32)
         out += cam * (self.height + 2) + 1
-        out *= self.width + 2
+        out *= cols
         out += col
         out += 1
         return out
 
+    def pixel(self, cam: int, row: np.ndarray, col: np.ndarray) -> np.ndarray:
+        """Flat index (int32) of lookup pixels ``(row, col)`` of camera ``cam`` in the stacked image."""
+        return self._flat(cam, row, col, self.width + 2)
+
     def sat_index(self, cam: int, row: np.ndarray, col: np.ndarray) -> np.ndarray:
         """Flat index (int32) in the summed-area table of the top-left corner of lookup pixel ``(row, col)``."""
-        out = row.astype(np.int32)
-        out += cam * (self.height + 2) + 1
-        out *= self.width + 3
-        out += col
-        out += 1
-        return out
+        return self._flat(cam, row, col, self.width + 3)
 
 
 @dataclass
