@@ -118,16 +118,6 @@ class FitParams:
 
 
 
-def coarse_points(idx: np.ndarray, pts: np.ndarray, factor: int = 3) -> tuple[np.ndarray, np.ndarray]:
-    """Block-average the voxels in ``factor``^3 blocks: centroids ``(M, 3)`` and voxel counts ``(M,)``."""
-    key = idx // factor
-    flat = (key[:, 0] * 4096 + key[:, 1]) * 4096 + key[:, 2]
-    uniq, inv = np.unique(flat, return_inverse=True)
-    cnt = np.bincount(inv).astype(np.float64)
-    c = np.stack([np.bincount(inv, weights=pts[:, k]) for k in range(3)], axis=1) / cnt[:, None]
-    return c, cnt
-
-
 def _section_residuals(q: np.ndarray, sec: np.ndarray, start: bool = True, end: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Residuals ``(N, 3)`` (x = overshoot, y, z) and their derivative ``(N, 3, 3)`` wrt ``q``.
 

@@ -16,17 +16,6 @@ N_PARTS = 11
 _NB6 = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.int64)
 
 
-def bounding_box(occ: np.ndarray) -> tuple[slice, slice, slice] | None:
-    """Slices of the smallest box holding the True voxels of ``occ`` (None when empty)."""
-    xy = np.any(occ, axis=2)
-    xs, ys = np.flatnonzero(xy.any(axis=1)), np.flatnonzero(xy.any(axis=0))
-    if len(xs) == 0:
-        return None
-    sx, sy = slice(int(xs[0]), int(xs[-1]) + 1), slice(int(ys[0]), int(ys[-1]) + 1)
-    zs = np.flatnonzero(np.any(occ[sx, sy], axis=(0, 1)))
-    return sx, sy, slice(int(zs[0]), int(zs[-1]) + 1)
-
-
 def occupied_voxels(occ: np.ndarray) -> np.ndarray:
     """Grid indices ``(N, 3)`` of the True voxels of a dense ``(X, Y, Z)`` array (C order)."""
     occ = np.asarray(occ)
