@@ -2,7 +2,6 @@ import cv2
 import numpy as np
 import pytest
 
-from dancestream.errors import TakeError
 from dancestream.take.calibration import Camera, look_at, read_calibration, write_calibration
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 import subprocess
 import sys
 
-import pytest
 
 from dancestream.cli import COMMANDS, cli, main
 

@@ -1,7 +1,6 @@
 """The real pipeline killed by SIGKILL at random moments resumes to a bit-identical store."""
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
