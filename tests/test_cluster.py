@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
+from dancestream.commands.pipeline import make_client
 from dancestream.engine.graph import parse_graph
 from dancestream.engine.runner import run_graph
 from dancestream.take.ingest import ingest
@@ -19,12 +20,9 @@ TESTS = str(Path(__file__).resolve().parent)
 
 @pytest.fixture(scope="module")
 def client():
-    import distributed
-
     # the worker processes import the test stages from conftest
     os.environ["PYTHONPATH"] = os.pathsep.join([TESTS] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])
-    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
-    c = distributed.Client(cluster)
+    c, cluster = make_client(None, 2)  # the cluster `dancestream run --workers 2` starts
     yield c
     c.close()
     cluster.close()
@@ -60,6 +58,18 @@ def test_two_workers_equal_local_run(tmp_path, client):
     # the per-frame blocks really spread over both workers
     workers = {t["worker"] for t in ts.data if "frames" in str(t["key"])}
     assert len(workers) == 2, workers
+
+
+def _profiling(dask_worker) -> tuple[bool, int]:
+    return bool(dask_worker.profile_recent.get("count")), len(dask_worker.profile_history)
+
+
+def test_workers_keep_no_profile_history(client):
+    """distributed's profiler would keep a profile per second per worker (tens of MB per run)."""
+    import time
+
+    client.submit(time.sleep, 0.5, pure=False).result()
+    assert all(n == 0 and not sampled for sampled, n in client.run(_profiling).values())
 
 
 def test_a_killed_worker_loses_and_corrupts_no_frame(tmp_path, client):

@@ -11,15 +11,20 @@ from dancestream.commands.progress import make_progress
 from dancestream.errors import DanceError
 
 
-def _scheduler(address: str | None, workers: int | None):
+def make_client(address: str | None, workers: int | None):
     """A distributed Client for ``--scheduler``/``--workers``, or None for the local threads."""
     if address is None and (workers is None or workers <= 0):
         return None, None
+    import dask
     from distributed import Client, LocalCluster
 
     if address is not None:
         return Client(address), None
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+    # distributed's statistical profiler keeps a profile per second of the last
+    # ``admin.low-level-log-length`` seconds in every worker: ~60 MB more per worker after
+    # 10 minutes (measured), and it samples every 10 ms. The run does not need it.
+    with dask.config.set({"distributed.worker.profile.enabled": False}):
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
     return Client(cluster), cluster
 
 
@@ -37,7 +42,7 @@ def do_run(store: Path | str, graph_path: Path | None, recompute=(), address=Non
     from dancestream.engine.runner import make_plan, run_plan
 
     graph = load_graph(graph_path)
-    client, cluster = _scheduler(address, workers)
+    client, cluster = make_client(address, workers)
     try:
         with store_lock(st.store_path(store), f"dancestream run {store}"):
             plan = make_plan(store, graph, recompute)
