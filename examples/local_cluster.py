@@ -13,6 +13,7 @@ import argparse
 import dataclasses
 import time
 
+import dask
 from distributed import Client, LocalCluster
 
 import dancestream
@@ -36,8 +37,10 @@ def main(argv: list[str] | None = None) -> None:
         graph = dataclasses.replace(graph, grid=Grid(graph.grid.lo, graph.grid.hi, args.voxel))
     ingest(args.take, args.store)
 
-    with LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
-            Client(cluster) as client:
+    # distributed's profiler keeps a profile per second in every worker (tens of MB per run)
+    with dask.config.set({"distributed.worker.profile.enabled": False}):
+        cluster = LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True, dashboard_address=None)
+    with cluster, Client(cluster) as client:
         events = []
         t0 = time.perf_counter()
         report = run_graph(args.store, graph, scheduler=client, progress=events.append)
