@@ -52,10 +52,12 @@ DEFAULTS: dict[str, Any] = {
     "hole_area": 30,
     "refine": True,
     "window": 5,
-    "chroma_weight": 3.0,
-    "texture": 0.0,
+    "luma_noise": 3.0,
+    "luma_bias": 0.15,
+    "chroma_noise": 2.0,
+    "chroma_blur": 0.25,
     "smooth": 0.6,
-    "coverage": 0.42,
+    "coverage": 0.35,
 }
 
 
@@ -182,7 +184,6 @@ def _square(r: int) -> np.ndarray:
 
 
 _SQUARES = (np.arange(256, dtype=np.float32) ** 2).reshape(1, 256)
-_SQUARES16 = (np.arange(256) ** 2).astype(np.uint16).reshape(1, 256)
 _CHROMA_SUM = np.array([[0.0, 1.0, 1.0]], np.float32)
 _NEUTRAL = np.array([0, 128, 128], np.uint8)  # YCrCb of black: the stacked image's padding
 
@@ -433,12 +434,31 @@ def _between(m8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate([R, 2 * r2 + 1]), np.concatenate([C, 2 * c2 + 1])
 
 
+def _partner_luma(c0: np.ndarray, c1: np.ndarray, c2: np.ndarray, yp: np.ndarray, ybe: np.ndarray,
+                  a_c: np.ndarray) -> np.ndarray:
+    """Of three candidate foreground lumas per pixel, the one whose mix with the backdrop (luma
+    ``ybe``) explains the pixel's luma ``yp`` with the coverage closest to the chroma's ``a_c``
+    (coverages clipped to [-0.5, 1.5]: a candidate on the wrong side of the backdrop loses; ties
+    go to the first)."""
+    dp, ac = yp - ybe, np.clip(a_c, -0.5, 1.5)
+
+    def err(c):
+        d = c - ybe
+        return np.abs(np.clip(dp / np.where(np.abs(d) > 1e-3, d, np.float32(1e-3)), -0.5, 1.5) - ac)
+
+    e0, e1, e2 = err(c0), err(c1), err(c2)
+    b1 = e1 < e0
+    best, e = np.where(b1, c1, c0), np.minimum(e0, e1)
+    return np.where(e2 < e, c2, best)
+
+
 def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, bgY: np.ndarray,
             images: np.ndarray, st: _Stack, tab: dict, p: dict) -> None:
     """Re-decide, in ``full`` (the 0/1 full-resolution stack), the pixels near the outline of the
     half-resolution mask ``m8`` (:func:`_between`) from their estimated coverage (module
-    docstring): the foreground from the samples of ``m8`` in a ``window`` of samples, the
-    backdrop's shadow / exposure factor from the samples beyond the outline's neighbours."""
+    docstring): the foreground from the inner samples of ``m8`` in a ``window`` of samples and the
+    full-resolution luma around the pixel, the backdrop's shadow / exposure factor from the samples
+    beyond the outline's neighbours."""
     R, Cc = _between(m8)
     keep = st.inside[R // 2, Cc // 2] > 0  # (not the gaps: a region may touch its image's edge)
     R, Cc = R[keep], Cc[keep]
@@ -448,43 +468,48 @@ def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, b
     hr = R // 2
     hidx = hr * m8.shape[1] + Cc // 2
     sbg = cv2.bitwise_and(1 - cv2.dilate(m8, _square(1)), st.inside)
-    fg = cv2.bitwise_and(ycc, ycc, mask=m8)
-
-    def box(a):  # window sums (exact integers: w^2 * 255 < 2^16 for w <= 15) at the samples hidx
-        s = cv2.boxFilter(a, cv2.CV_16U if w <= 15 else cv2.CV_32F, (w, w), normalize=False,
-                          borderType=cv2.BORDER_CONSTANT)
-        return np.take(s.reshape(-1, a.shape[-1]), hidx, axis=0).astype(np.float32)
-
-    # one box filter for the foreground samples' Y, Cr, Cb sums and count, and the backdrop samples'
-    # count and sums of luma and background luma
-    F = box(cv2.merge([fg, m8, sbg, Y8 * sbg, bgY * sbg]))
-    Nb = F[:, 4:]
+    # the foreground samples weighted 1, those whose 8 neighbours are foreground too (unmixed) 10
+    wt = cv2.scaleAdd(cv2.erode(m8, _square(1), borderType=cv2.BORDER_CONSTANT, borderValue=0), 9.0, m8)
+    wyc = cv2.multiply(ycc, cv2.merge([wt, wt, wt]), dtype=cv2.CV_16U)
+    # one box filter (exact integer window sums: w^2 * 2550 < 2^16 for w <= 5) at the samples hidx:
+    # the weighted foreground samples' Y, Cr, Cb sums and weight, the backdrop samples' count and
+    # sums of luma and background luma
+    F = cv2.boxFilter(cv2.merge([wyc, wt.astype(np.uint16), sbg.astype(np.uint16), (Y8 * sbg).astype(np.uint16),
+                                 (bgY * sbg).astype(np.uint16)]), cv2.CV_16U if w <= 5 else cv2.CV_32F,
+                      (w, w), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    F = np.take(F.reshape(-1, 7), hidx, axis=0).astype(np.float32)
     ok = F[:, 3] > 0.5
     mean = F[:, :3] / np.maximum(F[:, 3:4], 1.0)
-    if p["texture"] > 0:  # the foreground's variance (squares as 16 bits summed in 32-bit integers)
-        S2 = cv2.boxFilter(cv2.LUT(fg, _SQUARES16), cv2.CV_32S, (w, w), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        var = np.maximum(np.take(S2.reshape(-1, 3), hidx, axis=0) / np.maximum(F[:, 3:4], 1.0) - mean * mean, 0)
-        t_y, t_c = 1.0 + var[:, 0] / p["texture"], 1.0 + (var[:, 1] + var[:, 2]) / p["texture"]
-    else:
-        t_y = t_c = 1.0
     # the backdrop here: the background times the shadow / exposure factor of the sure backdrop nearby
+    Nb = F[:, 4:7]
     s = np.clip(np.where(Nb[:, 0] > 0.5, (Nb[:, 1] + 0.5) / (Nb[:, 2] + 0.5), 1.0), 0.3, 1.3)
     H, W = images.shape[1:3]
     g = (st.row_cam[hr] * H + 2 * st.row_img[hr] + R % 2) * W + Cc + 2 * st.col_off[hr]
     px = to_ycc(np.take(images.reshape(-1, 3), g, axis=0)[None]).reshape(-1, 3).astype(np.float32)  # (one row)
     bgp = np.take(tab["ycc"], g, axis=0).astype(np.float32)
-    yf, crf, cbf = mean[:, 0], mean[:, 1] - 128.0, mean[:, 2] - 128.0
+    crf, cbf = mean[:, 1] - 128.0, mean[:, 2] - 128.0
     yp, crp, cbp = px[:, 0], px[:, 1] - 128.0, px[:, 2] - 128.0
     ybe, bre, bbe = s * bgp[:, 0], s * (bgp[:, 1] - 128.0), s * (bgp[:, 2] - 128.0)
-    dy = yf - ybe
-    a_y = (yp - ybe) / np.where(np.abs(dy) > 1e-3, dy, 1e-3)
     ecr, ecb = crf - bre, cbf - bbe
     n2 = np.maximum(ecr * ecr + ecb * ecb, 1e-3)
     a_c = ((crp - bre) * ecr + (cbp - bbe) * ecb) / n2
-    w_y = dy * dy / t_y
-    w_c = p["chroma_weight"] * n2 / t_c
-    alpha = (w_y * a_y + w_c * a_c) / np.maximum(w_y + w_c, 1e-3)
-    fidx = (R * full.shape[1] + Cc)[ok]
+    # the luma partner: the window's mean, or the darkest or brightest of the pixels around (3x3, of
+    # those re-decided here: the outline's two sides) (stripes, checks, hair: the window's mean is
+    # not the colour the outline mixes with)
+    fidx = R * full.shape[1] + Cc
+    band = np.zeros(full.shape + (2,), np.uint8)
+    y8 = px[:, 0].astype(np.uint8)
+    band.reshape(-1, 2)[fidx] = np.stack([y8, 255 - y8], axis=1)
+    band = np.take(cv2.dilate(band, _square(1)).reshape(-1, 2), fidx, axis=0).astype(np.float32)
+    dy = _partner_luma(mean[:, 0], 255.0 - band[:, 1], band[:, 0], yp, ybe, a_c) - ybe
+    dy = np.where(np.abs(dy) > 1e-3, dy, np.float32(1e-3))
+    a_y = (yp - ybe) / dy
+    # each estimate weighted by its inverse variance: noise over contrast, plus the luma partner's
+    # error and the chroma's blur (4:2:0: the chroma of an outline pixel is its neighbours' too)
+    w_y = 1.0 / (p["luma_noise"] ** 2 / (dy * dy) + p["luma_bias"] ** 2)
+    w_c = 1.0 / (p["chroma_noise"] ** 2 / n2 + p["chroma_blur"] ** 2)
+    alpha = (w_y * a_y + w_c * a_c) / (w_y + w_c)
+    fidx = fidx[ok]
     alpha = alpha[ok]
     if p["smooth"] > 0:  # the coverage image (0..255), smoothed by a Gaussian at these pixels only
         a = full * np.uint8(255)
@@ -535,7 +560,7 @@ def check_params(params: dict[str, Any]) -> dict[str, Any]:
         raise GraphError(f"silhouette.chroma: unknown parameter(s) {sorted(bad)}; known: {sorted(DEFAULTS)}")
     p = {**DEFAULTS, **params}
     for k in ("noise_factor", "min_threshold", "max_threshold", "shadow_min", "shadow_max", "shadow_tolerance",
-              "luma_margin", "chroma_weight", "texture", "smooth", "coverage"):
+              "luma_margin", "luma_noise", "luma_bias", "chroma_noise", "chroma_blur", "smooth", "coverage"):
         v = p[k]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1000:
             raise GraphError(f"silhouette.chroma: {k} must be a non-negative number, got {v!r}")
@@ -566,7 +591,7 @@ class ChromaSilhouette(FrameStage):
 
     name = "silhouette.chroma"
     inputs = ("frames/image",)
-    version = "2"  # 2: half-resolution test, smoothed coverage (outputs differ from 1)
+    version = "3"  # 3: outline coverage from the luma partner chosen per pixel (outputs differ from 2)
 
     def __init__(self, **params: Any) -> None:
         super().__init__(**check_params(params))
