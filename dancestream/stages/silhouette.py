@@ -414,10 +414,10 @@ def _masks(images: np.ndarray, backgrounds: list[Background], p: dict, cache: di
     return out
 
 
-def _between(m8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _between(m8: np.ndarray, inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Full-resolution rows and columns of the pixels near the outline of the half-resolution mask
     ``m8``: the 2x2 blocks of the samples with a 4-neighbour that differs, and the pixels inside
-    2x2 sample blocks that disagree."""
+    2x2 sample blocks that disagree; only those whose sample is nonzero in ``inside`` (uint8)."""
     dh = cv2.bitwise_xor(m8[:, :-1], m8[:, 1:])  # between (i, j) and (i, j+1)
     dv = cv2.bitwise_xor(m8[:-1], m8[1:])  # between (i, j) and (i+1, j)
     dd = np.zeros_like(m8)
@@ -427,6 +427,8 @@ def _between(m8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ds[:, 1:] |= dh
     ds[:-1] |= dv
     ds[1:] |= dv
+    ds &= inside
+    dd &= inside
     r, c = _nonzero_rc(ds)
     R = ((2 * r)[:, None] + np.array([0, 0, 1, 1])).reshape(-1)
     C = ((2 * c)[:, None] + np.array([0, 1, 0, 1])).reshape(-1)
@@ -439,17 +441,14 @@ def _partner_luma(c0: np.ndarray, c1: np.ndarray, c2: np.ndarray, yp: np.ndarray
     """Of three candidate foreground lumas per pixel, the one whose mix with the backdrop (luma
     ``ybe``) explains the pixel's luma ``yp`` with the coverage closest to the chroma's ``a_c``
     (coverages clipped to [-0.5, 1.5]: a candidate on the wrong side of the backdrop loses; ties
-    go to the first)."""
+    go to the first). Selections by arithmetic: ``np.where`` on unpredictable masks is slow."""
     dp, ac = yp - ybe, np.clip(a_c, -0.5, 1.5)
-
-    def err(c):
-        d = c - ybe
-        return np.abs(np.clip(dp / np.where(np.abs(d) > 1e-3, d, np.float32(1e-3)), -0.5, 1.5) - ac)
-
-    e0, e1, e2 = err(c0), err(c1), err(c2)
+    off = np.float32(1e-3) - ybe  # (a candidate equal to the backdrop: a large coverage, not a division by 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e0, e1, e2 = (np.abs(np.clip(dp / (c + off), -0.5, 1.5) - ac) for c in (c0, c1, c2))
     b1 = e1 < e0
-    best, e = np.where(b1, c1, c0), np.minimum(e0, e1)
-    return np.where(e2 < e, c2, best)
+    best = c0 + b1 * (c1 - c0)
+    return best + (e2 < np.minimum(e0, e1)) * (c2 - best)
 
 
 def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, bgY: np.ndarray,
@@ -459,9 +458,7 @@ def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, b
     docstring): the foreground from the inner samples of ``m8`` in a ``window`` of samples and the
     full-resolution luma around the pixel, the backdrop's shadow / exposure factor from the samples
     beyond the outline's neighbours."""
-    R, Cc = _between(m8)
-    keep = st.inside[R // 2, Cc // 2] > 0  # (not the gaps: a region may touch its image's edge)
-    R, Cc = R[keep], Cc[keep]
+    R, Cc = _between(m8, st.inside)  # (not the gaps: a region may touch its image's edge)
     if not len(R):
         return
     w = p["window"]
@@ -472,22 +469,21 @@ def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, b
     wt = cv2.scaleAdd(cv2.erode(m8, _square(1), borderType=cv2.BORDER_CONSTANT, borderValue=0), 9.0, m8)
     wyc = cv2.multiply(ycc, cv2.merge([wt, wt, wt]), dtype=cv2.CV_16U)
     # one box filter (exact integer window sums: w^2 * 2550 < 2^16 for w <= 5) at the samples hidx:
-    # the weighted foreground samples' Y, Cr, Cb sums and weight, the backdrop samples' count and
-    # sums of luma and background luma
-    F = cv2.boxFilter(cv2.merge([wyc, wt.astype(np.uint16), sbg.astype(np.uint16), (Y8 * sbg).astype(np.uint16),
-                                 (bgY * sbg).astype(np.uint16)]), cv2.CV_16U if w <= 5 else cv2.CV_32F,
-                      (w, w), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    F = np.take(F.reshape(-1, 7), hidx, axis=0).astype(np.float32)
+    # the weighted foreground samples' Y, Cr, Cb sums and weight, the backdrop samples' sums of luma
+    # and of background luma
+    F = cv2.boxFilter(cv2.merge([wyc, wt.astype(np.uint16), (Y8 * sbg).astype(np.uint16), (bgY * sbg).astype(np.uint16)]),
+                      cv2.CV_16U if w <= 5 else cv2.CV_32F, (w, w), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    F = np.take(F.reshape(-1, 6), hidx, axis=0).astype(np.float32)
     ok = F[:, 3] > 0.5
-    mean = F[:, :3] / np.maximum(F[:, 3:4], 1.0)
+    inv = 1.0 / np.maximum(F[:, 3], 1.0)
     # the backdrop here: the background times the shadow / exposure factor of the sure backdrop nearby
-    Nb = F[:, 4:7]
-    s = np.clip(np.where(Nb[:, 0] > 0.5, (Nb[:, 1] + 0.5) / (Nb[:, 2] + 0.5), 1.0), 0.3, 1.3)
+    s = np.clip((F[:, 4] + 0.5) / (F[:, 5] + 0.5), 0.3, 1.3)  # (1 without backdrop samples)
     H, W = images.shape[1:3]
-    g = (st.row_cam[hr] * H + 2 * st.row_img[hr] + R % 2) * W + Cc + 2 * st.col_off[hr]
+    row0 = (st.row_cam * H + 2 * st.row_img) * W + 2 * st.col_off  # (a stack row's first pixel in the images)
+    g = np.take(row0, hr) + (R % 2) * W + Cc
     px = to_ycc(np.take(images.reshape(-1, 3), g, axis=0)[None]).reshape(-1, 3).astype(np.float32)  # (one row)
     bgp = np.take(tab["ycc"], g, axis=0).astype(np.float32)
-    crf, cbf = mean[:, 1] - 128.0, mean[:, 2] - 128.0
+    crf, cbf = F[:, 1] * inv - 128.0, F[:, 2] * inv - 128.0
     yp, crp, cbp = px[:, 0], px[:, 1] - 128.0, px[:, 2] - 128.0
     ybe, bre, bbe = s * bgp[:, 0], s * (bgp[:, 1] - 128.0), s * (bgp[:, 2] - 128.0)
     ecr, ecb = crf - bre, cbf - bbe
@@ -497,12 +493,14 @@ def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, b
     # those re-decided here: the outline's two sides) (stripes, checks, hair: the window's mean is
     # not the colour the outline mixes with)
     fidx = R * full.shape[1] + Cc
-    band = np.zeros(full.shape + (2,), np.uint8)
     y8 = px[:, 0].astype(np.uint8)
-    band.reshape(-1, 2)[fidx] = np.stack([y8, 255 - y8], axis=1)
-    band = np.take(cv2.dilate(band, _square(1)).reshape(-1, 2), fidx, axis=0).astype(np.float32)
-    dy = _partner_luma(mean[:, 0], 255.0 - band[:, 1], band[:, 0], yp, ybe, a_c) - ybe
-    dy = np.where(np.abs(dy) > 1e-3, dy, np.float32(1e-3))
+    band = np.zeros(full.size, np.uint8)
+    band[fidx] = y8
+    hi = np.take(cv2.dilate(band.reshape(full.shape), _square(1)).reshape(-1), fidx).astype(np.float32)
+    band[...] = 255
+    band[fidx] = y8
+    lo = np.take(cv2.erode(band.reshape(full.shape), _square(1)).reshape(-1), fidx).astype(np.float32)
+    dy = _partner_luma(F[:, 0] * inv, lo, hi, yp, ybe, a_c) + (np.float32(1e-3) - ybe)
     a_y = (yp - ybe) / dy
     # each estimate weighted by its inverse variance: noise over contrast, plus the luma partner's
     # error and the chroma's blur (4:2:0: the chroma of an outline pixel is its neighbours' too)
