@@ -58,6 +58,8 @@ DEFAULTS: dict[str, Any] = {
     "chroma_blur": 0.25,
     "smooth": 0.6,
     "coverage": 0.35,
+    "gap_chroma": 2.0,
+    "gap_luma": 0.12,
 }
 
 
@@ -257,7 +259,7 @@ def _tables(backgrounds: list[Background], p: dict, cache: dict | None) -> dict:
     ``cache``): YCrCb at half and quarter resolution ``half`` (C, h, w, 3), ``quarter``; at half
     resolution the integer luma bounds ``dark`` and ``bright`` (C, h, w) uint8 and the float rows
     ``packed_h`` (C*h*w, 8): cr, cb, ur, ub, lo * y, hi * y, y, 0; at full resolution ``ycc`` (C*H*W, 3)."""
-    key = ("tables", p["shadow_min"], p["shadow_max"], p["luma_margin"])
+    key = ("tables", p["shadow_min"], p["shadow_max"], p["luma_margin"], p["gap_luma"])
     if cache is not None and key in cache:
         return cache[key]
     for bg in backgrounds:
@@ -266,7 +268,7 @@ def _tables(backgrounds: list[Background], p: dict, cache: dict | None) -> dict:
             bg.y8 = np.ascontiguousarray(bg.ycc[..., 0])
     H, W = backgrounds[0].y.shape
     h, w = H // 2, W // 2
-    bounds = [bg.luma_bounds(*key[1:]) for bg in backgrounds]
+    bounds = [bg.luma_bounds(*key[1:4]) for bg in backgrounds]
     half = lambda a: np.ascontiguousarray(a[: 2 * h: 2, : 2 * w: 2])  # noqa: E731  (as INTER_NEAREST)
     # per sample, what the shadow test reads: cr, cb, ur, ub, lo * y, hi * y, y, 0
     packed = [np.stack([half(a) for a in (bg.cr, bg.cb, bg.ur, bg.ub, b[0], b[1], bg.y, np.zeros_like(bg.y))],
@@ -278,6 +280,8 @@ def _tables(backgrounds: list[Background], p: dict, cache: dict | None) -> dict:
          # integer luma bounds of a shadow: Y > lo * y iff Y > floor(lo * y), Y < hi * y iff Y < ceil(hi * y)
          "shadow_lo": np.stack([half(np.clip(np.floor(b[0]), 0, 255).astype(np.uint8)) for b in bounds]),
          "shadow_hi": np.stack([half(np.clip(np.ceil(b[1]), 0, 255).astype(np.uint8)) for b in bounds]),
+         # a narrow gap's luma tolerance (_masks): |Y - y| <= gap_luma * y iff |Y - y| <= floor(gap_luma * y)
+         "gap_tol": np.stack([half(np.clip(np.floor(p["gap_luma"] * bg.y8), 0, 255).astype(np.uint8)) for bg in backgrounds]),
          "packed_h": np.concatenate(packed), "ycc": np.stack([bg.ycc for bg in backgrounds]).reshape(-1, 3)}
     if cache is not None:
         cache[key] = t
@@ -390,7 +394,8 @@ def _masks(images: np.ndarray, backgrounds: list[Background], p: dict, cache: di
             images[c, 2 * r0: 2 * r1, 2 * c0: 2 * c1], (c1 - c0, r1 - r0), interpolation=cv2.INTER_NEAREST)
     ycc = to_ycc(half)
     bgc = _paste(st, tab["half"], _NEUTRAL)
-    differs = _chroma_d2(ycc, bgc) > t2[st.row_cam][:, None]
+    d2, t2r = _chroma_d2(ycc, bgc), t2[st.row_cam][:, None]
+    differs = d2 > t2r
     # luma: far brighter or darker than any lit or shadowed backdrop (integer thresholds)
     Y8 = cv2.extractChannel(ycc, 0)
     luma = (Y8 > _paste(st, tab["bright"], 255)) | (Y8 < _paste(st, tab["dark"], 0))
@@ -407,17 +412,24 @@ def _masks(images: np.ndarray, backgrounds: list[Background], p: dict, cache: di
     m8 = clean_mask(m.view(np.uint8), -(-p["min_area"] // 4), -(-p["hole_area"] // 4)).view(np.uint8)
     full = cv2.resize(m8, (2 * m8.shape[1], 2 * m8.shape[0]), interpolation=cv2.INTER_NEAREST)
     if p["refine"]:
-        _refine(full, m8, ycc, Y8, cv2.extractChannel(bgc, 0), images, st, tab, p)
+        # foreground samples with the backdrop's own luma and a weak chroma difference: a narrow gap
+        # (between the legs) takes the chroma of both sides (4:2:0); re-decided with the outline
+        bgY, gap = cv2.extractChannel(bgc, 0), None
+        if p["gap_chroma"] > 0:
+            gap = (d2 < np.float32(p["gap_chroma"] ** 2) * t2r) & (cv2.absdiff(Y8, bgY) <= _paste(st, tab["gap_tol"], 0))
+            gap = cv2.bitwise_and(cv2.dilate(cv2.bitwise_and(m8, gap.view(np.uint8)), _square(1)), m8)  # (and next to)
+        _refine(full, m8, ycc, Y8, bgY, images, st, tab, p, gap)
     o8 = out.view(np.uint8)  # (0/1 into the bool array's bytes: a plain copy)
     for c, (r0, r1, c0, c1), t0 in zip(st.cams, st.boxes, st.top):
         o8[c, 2 * r0: 2 * r1, 2 * c0: 2 * c1] = full[2 * t0: 2 * (t0 + r1 - r0), 2 * st.gap: 2 * (st.gap + c1 - c0)]
     return out
 
 
-def _between(m8: np.ndarray, inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _between(m8: np.ndarray, inside: np.ndarray, extra: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Full-resolution rows and columns of the pixels near the outline of the half-resolution mask
-    ``m8``: the 2x2 blocks of the samples with a 4-neighbour that differs, and the pixels inside
-    2x2 sample blocks that disagree; only those whose sample is nonzero in ``inside`` (uint8)."""
+    ``m8``: the 2x2 blocks of the samples with a 4-neighbour that differs (or nonzero in ``extra``,
+    uint8), and the pixels inside 2x2 sample blocks that disagree; only those whose sample is
+    nonzero in ``inside`` (uint8)."""
     dh = cv2.bitwise_xor(m8[:, :-1], m8[:, 1:])  # between (i, j) and (i, j+1)
     dv = cv2.bitwise_xor(m8[:-1], m8[1:])  # between (i, j) and (i+1, j)
     dd = np.zeros_like(m8)
@@ -427,6 +439,8 @@ def _between(m8: np.ndarray, inside: np.ndarray) -> tuple[np.ndarray, np.ndarray
     ds[:, 1:] |= dh
     ds[:-1] |= dv
     ds[1:] |= dv
+    if extra is not None:
+        ds |= extra
     ds &= inside
     dd &= inside
     r, c = _nonzero_rc(ds)
@@ -452,13 +466,13 @@ def _partner_luma(c0: np.ndarray, c1: np.ndarray, c2: np.ndarray, yp: np.ndarray
 
 
 def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, bgY: np.ndarray,
-            images: np.ndarray, st: _Stack, tab: dict, p: dict) -> None:
+            images: np.ndarray, st: _Stack, tab: dict, p: dict, extra: np.ndarray | None = None) -> None:
     """Re-decide, in ``full`` (the 0/1 full-resolution stack), the pixels near the outline of the
     half-resolution mask ``m8`` (:func:`_between`) from their estimated coverage (module
     docstring): the foreground from the inner samples of ``m8`` in a ``window`` of samples and the
     full-resolution luma around the pixel, the backdrop's shadow / exposure factor from the samples
     beyond the outline's neighbours."""
-    R, Cc = _between(m8, st.inside)  # (not the gaps: a region may touch its image's edge)
+    R, Cc = _between(m8, st.inside, extra)  # (not the gaps: a region may touch its image's edge)
     if not len(R):
         return
     w = p["window"]
@@ -558,7 +572,8 @@ def check_params(params: dict[str, Any]) -> dict[str, Any]:
         raise GraphError(f"silhouette.chroma: unknown parameter(s) {sorted(bad)}; known: {sorted(DEFAULTS)}")
     p = {**DEFAULTS, **params}
     for k in ("noise_factor", "min_threshold", "max_threshold", "shadow_min", "shadow_max", "shadow_tolerance",
-              "luma_margin", "luma_noise", "luma_bias", "chroma_noise", "chroma_blur", "smooth", "coverage"):
+              "luma_margin", "luma_noise", "luma_bias", "chroma_noise", "chroma_blur", "smooth", "coverage",
+              "gap_chroma", "gap_luma"):
         v = p[k]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1000:
             raise GraphError(f"silhouette.chroma: {k} must be a non-negative number, got {v!r}")
