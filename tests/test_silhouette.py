@@ -42,11 +42,9 @@ def load_take(take: Path):
     return cams, bg, imgs, masks, gt
 
 
-# seeds not used for tuning the parameters (those were 11-14), and the least recall per image each
-# must reach: the target 0.995 on the kimono; on plain dark cloth against the dark backdrop the
-# outline pixels are ambiguous (a 50 % mix of black cloth looks like the backdrop in shadow) and
-# the default coverage threshold keeps the IoU rather than the last 0.5 % of recall
-_ACCURACY_TAKES = {"plain-71": (71, False, 0.985), "kimono-72": (72, True, 0.995)}
+# seeds not used for tuning the parameters (those were 11-17), and the least recall per image each
+# must reach: the target 0.995 (plain and kimono)
+_ACCURACY_TAKES = {"plain-71": (71, False, 0.995), "kimono-72": (72, True, 0.995)}
 
 
 @pytest.fixture(scope="module", params=list(_ACCURACY_TAKES))
@@ -96,6 +94,57 @@ def test_refinement_is_what_reaches_both(take):
 @pytest.fixture(scope="module")
 def plain_take(tmp_path_factory):
     return load_take(synthetic_take(tmp_path_factory, 11, False))
+
+
+def _jpeg420(rgb: np.ndarray) -> np.ndarray:
+    """``rgb`` through a JPEG at quality 90 with 4:2:0 chroma (as the synthetic takes)."""
+    params = [cv2.IMWRITE_JPEG_QUALITY, 90, cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420]
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), params)
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]
+
+
+def _striped_limb(seed: int, dark, light, wall, H: int = 120, W: int = 160):
+    """A limb with stripes across it (a sleeve) at a slant on a plain wall, each pixel the mean of
+    2x2 sub-samples (as the renderer): image, background and true mask (the pixel centre inside)."""
+    rng = np.random.default_rng(seed)
+    ang, half_width = rng.uniform(0.2, 0.6), 6 + rng.uniform(0, 1)
+    c, s = np.cos(ang), np.sin(ang)
+
+    def limb(yy, xx):
+        u, v = (xx - W / 2) * c + (yy - H / 2) * s, -(xx - W / 2) * s + (yy - H / 2) * c
+        return (np.abs(u) < 55) & (np.abs(v) < half_width), np.floor(u / 3.0) % 2 == 0
+
+    yy, xx = np.mgrid[0:2 * H, 0:2 * W] / 2.0 + 0.25
+    inside, stripe = limb(yy, xx)
+    sub = np.where(inside[..., None], np.where(stripe[..., None], np.float32(dark), np.float32(light)), np.float32(wall))
+    img = sub.reshape(H, 2, W, 2, 3).mean(axis=(1, 3)) + rng.normal(0, 2.5, (H, W, 3))
+    bg = np.float32(wall) + rng.normal(0, 2.5, (H, W, 3))
+    true = limb(*(np.mgrid[0:H, 0:W] + 0.5))[0]
+    as8 = lambda a: _jpeg420(np.clip(a, 0, 255).astype(np.uint8))  # noqa: E731
+    return as8(img), as8(bg), true
+
+
+@pytest.mark.parametrize("light, wall", [((160, 120, 100), (20, 60, 25)), ((200, 170, 150), (30, 90, 40))])
+def test_black_stripes_on_a_dark_wall(light, wall):
+    # the outline's black stripes mix with a dark wall into the wall's colour at half light, and the
+    # window's mean (black and light cloth) is neither side: with one foreground colour per window
+    # the recall was 0.90-0.94 here (IoU 0.86-0.89); the luma partner chosen per pixel keeps it
+    for seed in range(4):
+        img, bg, true = _striped_limb(seed, (15, 15, 20), light, wall)
+        recall, iou, off = scores(chroma_mask(img, Background.from_rgb(bg)), true)
+        assert recall >= 0.995 and iou >= 0.92 and off <= 0.01 * true.sum(), (seed, recall, iou, off)
+
+
+def test_partner_luma_agrees_with_the_chroma():
+    from dancestream.stages.silhouette import _partner_luma
+
+    ybe = np.full(4, 100.0, np.float32)
+    yp = np.float32([60, 60, 130, 100])  # a pixel darker, darker, brighter than the backdrop, equal
+    a_c = np.float32([0.5, 1.0, 0.5, 0.0])
+    mean, lo, hi = np.float32([150, 150, 150, 150]), np.float32([20, 60, 90, 99]), np.float32([140, 140, 160, 101])
+    got = _partner_luma(mean, lo, hi, yp, ybe, a_c)
+    # 60 = 0.5 * 20 + 0.5 * 100 (lo); 60 = 1.0 * 60 (lo); 130 = 0.5 * 160 + 0.5 * 100 (hi); a tie: the mean
+    assert np.array_equal(got, np.float32([20, 60, 160, 150])), got
 
 
 def test_chroma_beats_rgb_on_the_shadowed_floor(plain_take):
@@ -166,7 +215,8 @@ def test_stage_protocol_and_params():
     out = stage.compute(static, {"frames/image": img})["silhouettes/mask"]
     assert out.shape == (2, 60, 80) and out.dtype == bool
     assert out[:, 21:39, 31:49].all() and not out[:, :15].any()
-    for bad in ({"threshold": -3}, {"window": 4}, {"refine": "no"}, {"colour": 1}, {"shadow_min": 1.5}):
+    for bad in ({"threshold": -3}, {"window": 4}, {"refine": "no"}, {"colour": 1}, {"shadow_min": 1.5},
+                {"luma_noise": 0, "luma_bias": 0}, {"gap_luma": 1.0}):
         with pytest.raises(GraphError, match="silhouette.chroma"):
             ChromaSilhouette(**bad)
 

@@ -13,14 +13,25 @@
 3. The test runs at half resolution, on every other pixel (JPEG 4:2:0 stores the chroma at half
    resolution anyway); clean-up there: connected components under ``min_area`` pixels dropped,
    holes under ``hole_area`` filled (areas in full-resolution pixels).
-4. Outline refinement at full resolution. The pixels between two samples that disagree, and the
-   2x2 blocks of the samples at the outline, get a coverage: a mix of the nearby foreground (mean
-   of the foreground samples in a ``window`` of samples) and the backdrop (the background times
-   the local shadow/exposure factor of the backdrop samples beyond the outline), estimated from
-   the pixel's full-resolution luma and chroma, each weighted by its contrast (chroma by
-   ``chroma_weight``; ``texture`` > 0 discounts both where the foreground varies). The coverage
-   image (the samples' 0/1 elsewhere) is smoothed by a Gaussian of ``smooth`` pixels (the
-   estimates are noisy, the outline smooth); pixels above ``coverage`` are foreground.
+4. Outline refinement at full resolution. The pixels between two samples that disagree, the 2x2
+   blocks of the samples at the outline, and those of narrow gaps (foreground samples with the
+   backdrop's luma, within ``gap_luma``, and a chroma difference under ``gap_chroma`` times the
+   threshold: 4:2:0 gives a 3-pixel gap between the legs the chroma of both sides) and their
+   neighbours get a coverage: a mix of the foreground and the backdrop (the background times the
+   local shadow/exposure factor of the backdrop samples beyond the outline). The chroma's estimate
+   uses the mean of the foreground samples in a ``window`` of samples, the unmixed ones (all 8
+   neighbours foreground) weighted 10 to 1. The luma's partner is chosen per pixel among that
+   mean and the darkest and the brightest of the outline pixels around (3x3): the one whose
+   coverage is closest to the chroma's (stripes, checks and hair: the window's mean is not the
+   colour an outline pixel mixes with, and a wrong partner puts a dark outline pixel on the far
+   side of the backdrop). The two estimates are averaged with inverse-variance weights: noise
+   (``luma_noise``, ``chroma_noise`` levels) over contrast, plus a floor for the luma partner's
+   error (``luma_bias``) and for the chroma's blur (``chroma_blur``: 4:2:0 chroma is a 2x2 mean,
+   so the chroma of an outline pixel is partly its neighbours'; the luma is the sharp one). The
+   coverage image (the samples' 0/1 elsewhere) is smoothed by a Gaussian of ``smooth`` pixels;
+   pixels above ``coverage`` are foreground. A pixel whose centre is covered can show a coverage
+   of 0.5 (the image's pixel is a 2x2 sub-sample mean): ``coverage`` below 0.5 keeps those (recall
+   first), at the price of about half of them being one pixel too many.
 
 Speed: a chroma test on every fourth pixel gives each camera's region of interest (its box plus a
 margin); the half-resolution regions of all cameras of a frame are stacked into one image,
@@ -593,6 +604,11 @@ def check_params(params: dict[str, Any]) -> dict[str, Any]:
         raise GraphError("silhouette.chroma: min_threshold is above max_threshold")
     if not 0 < p["shadow_min"] < 1 <= p["shadow_max"]:
         raise GraphError("silhouette.chroma: need 0 < shadow_min < 1 <= shadow_max")
+    for noise, floor in (("luma_noise", "luma_bias"), ("chroma_noise", "chroma_blur")):
+        if p[noise] == 0 and p[floor] == 0:
+            raise GraphError(f"silhouette.chroma: {noise} and {floor} cannot both be 0 (an estimate without error)")
+    if not p["gap_luma"] < 1:
+        raise GraphError(f"silhouette.chroma: gap_luma must be below 1, got {p['gap_luma']}")
     return p
 
 
