@@ -270,7 +270,7 @@ def _tables(backgrounds: list[Background], p: dict, cache: dict | None) -> dict:
     ``cache``): YCrCb at half and quarter resolution ``half`` (C, h, w, 3), ``quarter``; at half
     resolution the integer luma bounds ``dark`` and ``bright`` (C, h, w) uint8 and the float rows
     ``packed_h`` (C*h*w, 8): cr, cb, ur, ub, lo * y, hi * y, y, 0; at full resolution ``ycc`` (C*H*W, 3)."""
-    key = ("tables", p["shadow_min"], p["shadow_max"], p["luma_margin"], p["gap_luma"])
+    key = ("tables", p["shadow_min"], p["shadow_max"], p["luma_margin"])
     if cache is not None and key in cache:
         return cache[key]
     for bg in backgrounds:
@@ -279,7 +279,7 @@ def _tables(backgrounds: list[Background], p: dict, cache: dict | None) -> dict:
             bg.y8 = np.ascontiguousarray(bg.ycc[..., 0])
     H, W = backgrounds[0].y.shape
     h, w = H // 2, W // 2
-    bounds = [bg.luma_bounds(*key[1:4]) for bg in backgrounds]
+    bounds = [bg.luma_bounds(*key[1:]) for bg in backgrounds]
     half = lambda a: np.ascontiguousarray(a[: 2 * h: 2, : 2 * w: 2])  # noqa: E731  (as INTER_NEAREST)
     # per sample, what the shadow test reads: cr, cb, ur, ub, lo * y, hi * y, y, 0
     packed = [np.stack([half(a) for a in (bg.cr, bg.cb, bg.ur, bg.ub, b[0], b[1], bg.y, np.zeros_like(bg.y))],
@@ -291,8 +291,6 @@ def _tables(backgrounds: list[Background], p: dict, cache: dict | None) -> dict:
          # integer luma bounds of a shadow: Y > lo * y iff Y > floor(lo * y), Y < hi * y iff Y < ceil(hi * y)
          "shadow_lo": np.stack([half(np.clip(np.floor(b[0]), 0, 255).astype(np.uint8)) for b in bounds]),
          "shadow_hi": np.stack([half(np.clip(np.ceil(b[1]), 0, 255).astype(np.uint8)) for b in bounds]),
-         # a narrow gap's luma tolerance (_masks): |Y - y| <= gap_luma * y iff |Y - y| <= floor(gap_luma * y)
-         "gap_tol": np.stack([half(np.clip(np.floor(p["gap_luma"] * bg.y8), 0, 255).astype(np.uint8)) for bg in backgrounds]),
          "packed_h": np.concatenate(packed), "ycc": np.stack([bg.ycc for bg in backgrounds]).reshape(-1, 3)}
     if cache is not None:
         cache[key] = t
@@ -405,8 +403,8 @@ def _masks(images: np.ndarray, backgrounds: list[Background], p: dict, cache: di
             images[c, 2 * r0: 2 * r1, 2 * c0: 2 * c1], (c1 - c0, r1 - r0), interpolation=cv2.INTER_NEAREST)
     ycc = to_ycc(half)
     bgc = _paste(st, tab["half"], _NEUTRAL)
-    d2, t2r = _chroma_d2(ycc, bgc), t2[st.row_cam][:, None]
-    differs = d2 > t2r
+    d2 = _chroma_d2(ycc, bgc)
+    differs = d2 > t2[st.row_cam][:, None]
     # luma: far brighter or darker than any lit or shadowed backdrop (integer thresholds)
     Y8 = cv2.extractChannel(ycc, 0)
     luma = (Y8 > _paste(st, tab["bright"], 255)) | (Y8 < _paste(st, tab["dark"], 0))
@@ -416,20 +414,28 @@ def _masks(images: np.ndarray, backgrounds: list[Background], p: dict, cache: di
     maybe &= (Y8 > _paste(st, tab["shadow_lo"], 255)) & (Y8 < _paste(st, tab["shadow_hi"], 0))
     rr, cc = _nonzero_rc(maybe.view(np.uint8))
     hh, hw = H // 2, W // 2
+    gap = None
     if len(rr):
         g = (st.row_cam[rr] * hh + st.row_img[rr]) * hw + cc + st.col_off[rr]
-        sh = _shadow(ycc[rr, cc], np.take(tab["packed_h"], g, axis=0), p)
+        px, bgp = ycc[rr, cc], np.take(tab["packed_h"], g, axis=0)
+        sh = _shadow(px, bgp, p)
         m[rr[sh], cc[sh]] = False
+        if p["refine"] and p["gap_chroma"] > 0:
+            # not shadows but with the backdrop's luma and a weak chroma difference: maybe a narrow
+            # gap (between the legs), which 4:2:0 gives the chroma of both sides; these and their
+            # neighbours are re-decided with the outline
+            k = ~sh & (px[:, 0] > (1.0 - p["gap_luma"]) * bgp[:, 6])
+            k &= d2[rr, cc] < np.float32(p["gap_chroma"] ** 2) * t2[st.row_cam[rr]]
+            if k.any():
+                gap = np.zeros(st.shape, np.uint8)
+                gap[rr[k], cc[k]] = 1
     m8 = clean_mask(m.view(np.uint8), -(-p["min_area"] // 4), -(-p["hole_area"] // 4)).view(np.uint8)
     full = cv2.resize(m8, (2 * m8.shape[1], 2 * m8.shape[0]), interpolation=cv2.INTER_NEAREST)
     if p["refine"]:
-        # foreground samples with the backdrop's own luma and a weak chroma difference: a narrow gap
-        # (between the legs) takes the chroma of both sides (4:2:0); re-decided with the outline
-        bgY, gap = cv2.extractChannel(bgc, 0), None
-        if p["gap_chroma"] > 0:
-            gap = (d2 < np.float32(p["gap_chroma"] ** 2) * t2r) & (cv2.absdiff(Y8, bgY) <= _paste(st, tab["gap_tol"], 0))
-            gap = cv2.bitwise_and(cv2.dilate(cv2.bitwise_and(m8, gap.view(np.uint8)), _square(1)), m8)  # (and next to)
-        _refine(full, m8, ycc, Y8, bgY, images, st, tab, p, gap)
+        if p["gap_chroma"] > 0:  # (and the holes the clean-up filled)
+            filled = cv2.subtract(m8, m.view(np.uint8))
+            gap = cv2.bitwise_and(cv2.dilate(filled if gap is None else filled | gap, _square(1)), m8)
+        _refine(full, m8, ycc, Y8, cv2.extractChannel(bgc, 0), images, st, tab, p, gap)
     o8 = out.view(np.uint8)  # (0/1 into the bool array's bytes: a plain copy)
     for c, (r0, r1, c0, c1), t0 in zip(st.cams, st.boxes, st.top):
         o8[c, 2 * r0: 2 * r1, 2 * c0: 2 * c1] = full[2 * t0: 2 * (t0 + r1 - r0), 2 * st.gap: 2 * (st.gap + c1 - c0)]
@@ -534,16 +540,12 @@ def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, b
     alpha = (w_y * a_y + w_c * a_c) / (w_y + w_c)
     fidx = fidx[ok]
     alpha = alpha[ok]
-    if p["smooth"] > 0:  # the coverage image (0..255), smoothed by a Gaussian at these pixels only
+    if p["smooth"] > 0:  # the coverage image (0..255) smoothed by a Gaussian (the gaps wider than its reach)
         a = full * np.uint8(255)
         a.reshape(-1)[fidx] = np.clip(alpha * 255.0 + 0.5, 0, 255).astype(np.uint8)
         r = _smooth_radius(p)
-        k = cv2.getGaussianKernel(2 * r + 1, p["smooth"], cv2.CV_32F).reshape(-1) / np.float32(np.sqrt(255.0))
-        a = a.reshape(-1)
-        alpha = np.zeros(len(fidx), np.float32)
-        for i in range(-r, r + 1):  # (the stack's gaps are wider than r: no wrapping)
-            for j in range(-r, r + 1):
-                alpha += k[i + r] * k[j + r] * np.take(a, fidx + (i * full.shape[1] + j))
+        k = cv2.getGaussianKernel(2 * r + 1, p["smooth"], cv2.CV_32F) / np.float32(np.sqrt(255.0))
+        alpha = np.take(cv2.sepFilter2D(a, cv2.CV_32F, k, k, borderType=cv2.BORDER_CONSTANT).reshape(-1), fidx)
     full.reshape(-1)[fidx] = alpha > p["coverage"]
 
 
