@@ -116,7 +116,8 @@ def _striped_limb(seed: int, dark, light, wall, H: int = 120, W: int = 160):
 
     yy, xx = np.mgrid[0:2 * H, 0:2 * W] / 2.0 + 0.25
     inside, stripe = limb(yy, xx)
-    sub = np.where(inside[..., None], np.where(stripe[..., None], np.float32(dark), np.float32(light)), np.float32(wall))
+    cloth = np.where(stripe[..., None], np.float32(dark), np.float32(light))
+    sub = np.where(inside[..., None], cloth, np.float32(wall))
     img = sub.reshape(H, 2, W, 2, 3).mean(axis=(1, 3)) + rng.normal(0, 2.5, (H, W, 3))
     bg = np.float32(wall) + rng.normal(0, 2.5, (H, W, 3))
     true = limb(*(np.mgrid[0:H, 0:W] + 0.5))[0]

@@ -14,11 +14,12 @@
    resolution anyway); clean-up there: connected components under ``min_area`` pixels dropped,
    holes under ``hole_area`` filled (areas in full-resolution pixels).
 4. Outline refinement at full resolution. The pixels between two samples that disagree, the 2x2
-   blocks of the samples at the outline, and those of narrow gaps (foreground samples with the
-   backdrop's luma, within ``gap_luma``, and a chroma difference under ``gap_chroma`` times the
-   threshold: 4:2:0 gives a 3-pixel gap between the legs the chroma of both sides) and their
-   neighbours get a coverage: a mix of the foreground and the backdrop (the background times the
-   local shadow/exposure factor of the backdrop samples beyond the outline). The chroma's estimate
+   blocks of the samples at the outline, and those of narrow gaps and their neighbours get a
+   coverage (a gap: a sample that fails the shadow test with a luma above ``1 - gap_luma`` times
+   the backdrop's and a chroma difference under ``gap_chroma`` times the threshold, or a hole the
+   clean-up filled; 4:2:0 gives a 3-pixel gap between the legs the chroma of both sides): a mix
+   of the foreground and the backdrop (the background times the local shadow/exposure factor of
+   the backdrop samples beyond the outline). The chroma's estimate
    uses the mean of the foreground samples in a ``window`` of samples, the unmixed ones (all 8
    neighbours foreground) weighted 10 to 1. The luma's partner is chosen per pixel among that
    mean and the darkest and the brightest of the outline pixels around (3x3): the one whose
@@ -502,8 +503,9 @@ def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, b
     # one box filter (exact integer window sums: w^2 * 2550 < 2^16 for w <= 5) at the samples hidx:
     # the weighted foreground samples' Y, Cr, Cb sums and weight, the backdrop samples' sums of luma
     # and of background luma
-    F = cv2.boxFilter(cv2.merge([wyc, wt.astype(np.uint16), (Y8 * sbg).astype(np.uint16), (bgY * sbg).astype(np.uint16)]),
-                      cv2.CV_16U if w <= 5 else cv2.CV_32F, (w, w), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    u16 = [a.astype(np.uint16) for a in (wt, Y8 * sbg, bgY * sbg)]
+    F = cv2.boxFilter(cv2.merge([wyc] + u16), cv2.CV_16U if w <= 5 else cv2.CV_32F, (w, w), normalize=False,
+                      borderType=cv2.BORDER_CONSTANT)
     F = np.take(F.reshape(-1, 6), hidx, axis=0).astype(np.float32)
     ok = F[:, 3] > 0.5
     inv = 1.0 / np.maximum(F[:, 3], 1.0)
