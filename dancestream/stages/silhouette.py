@@ -13,14 +13,26 @@
 3. The test runs at half resolution, on every other pixel (JPEG 4:2:0 stores the chroma at half
    resolution anyway); clean-up there: connected components under ``min_area`` pixels dropped,
    holes under ``hole_area`` filled (areas in full-resolution pixels).
-4. Outline refinement at full resolution. The pixels between two samples that disagree, and the
-   2x2 blocks of the samples at the outline, get a coverage: a mix of the nearby foreground (mean
-   of the foreground samples in a ``window`` of samples) and the backdrop (the background times
-   the local shadow/exposure factor of the backdrop samples beyond the outline), estimated from
-   the pixel's full-resolution luma and chroma, each weighted by its contrast (chroma by
-   ``chroma_weight``; ``texture`` > 0 discounts both where the foreground varies). The coverage
-   image (the samples' 0/1 elsewhere) is smoothed by a Gaussian of ``smooth`` pixels (the
-   estimates are noisy, the outline smooth); pixels above ``coverage`` are foreground.
+4. Outline refinement at full resolution. The pixels between two samples that disagree, the 2x2
+   blocks of the samples at the outline, and those of narrow gaps and their neighbours get a
+   coverage (a gap: a sample that fails the shadow test with a luma above ``1 - gap_luma`` times
+   the backdrop's and a chroma difference under ``gap_chroma`` times the threshold, or a hole the
+   clean-up filled; 4:2:0 gives a 3-pixel gap between the legs the chroma of both sides): a mix
+   of the foreground and the backdrop (the background times the local shadow/exposure factor of
+   the backdrop samples beyond the outline). The chroma's estimate
+   uses the mean of the foreground samples in a ``window`` of samples, the unmixed ones (all 8
+   neighbours foreground) weighted 10 to 1. The luma's partner is chosen per pixel among that
+   mean and the darkest and the brightest of the outline pixels around (3x3): the one whose
+   coverage is closest to the chroma's (stripes, checks and hair: the window's mean is not the
+   colour an outline pixel mixes with, and a wrong partner puts a dark outline pixel on the far
+   side of the backdrop). The two estimates are averaged with inverse-variance weights: noise
+   (``luma_noise``, ``chroma_noise`` levels) over contrast, plus a floor for the luma partner's
+   error (``luma_bias``) and for the chroma's blur (``chroma_blur``: 4:2:0 chroma is a 2x2 mean,
+   so the chroma of an outline pixel is partly its neighbours'; the luma is the sharp one). The
+   coverage image (the samples' 0/1 elsewhere) is smoothed by a Gaussian of ``smooth`` pixels;
+   pixels above ``coverage`` are foreground. A pixel whose centre is covered can show a coverage
+   of 0.5 (the image's pixel is a 2x2 sub-sample mean): ``coverage`` below 0.5 keeps those (recall
+   first), at the price of about half of them being one pixel too many.
 
 Speed: a chroma test on every fourth pixel gives each camera's region of interest (its box plus a
 margin); the half-resolution regions of all cameras of a frame are stacked into one image,
@@ -52,10 +64,14 @@ DEFAULTS: dict[str, Any] = {
     "hole_area": 30,
     "refine": True,
     "window": 5,
-    "chroma_weight": 3.0,
-    "texture": 0.0,
+    "luma_noise": 3.0,
+    "luma_bias": 0.15,
+    "chroma_noise": 2.0,
+    "chroma_blur": 0.25,
     "smooth": 0.6,
-    "coverage": 0.42,
+    "coverage": 0.35,
+    "gap_chroma": 2.0,
+    "gap_luma": 0.12,
 }
 
 
@@ -182,7 +198,6 @@ def _square(r: int) -> np.ndarray:
 
 
 _SQUARES = (np.arange(256, dtype=np.float32) ** 2).reshape(1, 256)
-_SQUARES16 = (np.arange(256) ** 2).astype(np.uint16).reshape(1, 256)
 _CHROMA_SUM = np.array([[0.0, 1.0, 1.0]], np.float32)
 _NEUTRAL = np.array([0, 128, 128], np.uint8)  # YCrCb of black: the stacked image's padding
 
@@ -389,7 +404,8 @@ def _masks(images: np.ndarray, backgrounds: list[Background], p: dict, cache: di
             images[c, 2 * r0: 2 * r1, 2 * c0: 2 * c1], (c1 - c0, r1 - r0), interpolation=cv2.INTER_NEAREST)
     ycc = to_ycc(half)
     bgc = _paste(st, tab["half"], _NEUTRAL)
-    differs = _chroma_d2(ycc, bgc) > t2[st.row_cam][:, None]
+    d2 = _chroma_d2(ycc, bgc)
+    differs = d2 > t2[st.row_cam][:, None]
     # luma: far brighter or darker than any lit or shadowed backdrop (integer thresholds)
     Y8 = cv2.extractChannel(ycc, 0)
     luma = (Y8 > _paste(st, tab["bright"], 255)) | (Y8 < _paste(st, tab["dark"], 0))
@@ -399,24 +415,39 @@ def _masks(images: np.ndarray, backgrounds: list[Background], p: dict, cache: di
     maybe &= (Y8 > _paste(st, tab["shadow_lo"], 255)) & (Y8 < _paste(st, tab["shadow_hi"], 0))
     rr, cc = _nonzero_rc(maybe.view(np.uint8))
     hh, hw = H // 2, W // 2
+    gap = None
     if len(rr):
         g = (st.row_cam[rr] * hh + st.row_img[rr]) * hw + cc + st.col_off[rr]
-        sh = _shadow(ycc[rr, cc], np.take(tab["packed_h"], g, axis=0), p)
+        px, bgp = ycc[rr, cc], np.take(tab["packed_h"], g, axis=0)
+        sh = _shadow(px, bgp, p)
         m[rr[sh], cc[sh]] = False
+        if p["refine"] and p["gap_chroma"] > 0:
+            # not shadows but with the backdrop's luma and a weak chroma difference: maybe a narrow
+            # gap (between the legs), which 4:2:0 gives the chroma of both sides; these and their
+            # neighbours are re-decided with the outline
+            k = ~sh & (px[:, 0] > (1.0 - p["gap_luma"]) * bgp[:, 6])
+            k &= d2[rr, cc] < np.float32(p["gap_chroma"] ** 2) * t2[st.row_cam[rr]]
+            if k.any():
+                gap = np.zeros(st.shape, np.uint8)
+                gap[rr[k], cc[k]] = 1
     m8 = clean_mask(m.view(np.uint8), -(-p["min_area"] // 4), -(-p["hole_area"] // 4)).view(np.uint8)
     full = cv2.resize(m8, (2 * m8.shape[1], 2 * m8.shape[0]), interpolation=cv2.INTER_NEAREST)
     if p["refine"]:
-        _refine(full, m8, ycc, Y8, cv2.extractChannel(bgc, 0), images, st, tab, p)
+        if p["gap_chroma"] > 0:  # (and the holes the clean-up filled)
+            filled = cv2.subtract(m8, m.view(np.uint8))
+            gap = cv2.bitwise_and(cv2.dilate(filled if gap is None else filled | gap, _square(1)), m8)
+        _refine(full, m8, ycc, Y8, cv2.extractChannel(bgc, 0), images, st, tab, p, gap)
     o8 = out.view(np.uint8)  # (0/1 into the bool array's bytes: a plain copy)
     for c, (r0, r1, c0, c1), t0 in zip(st.cams, st.boxes, st.top):
         o8[c, 2 * r0: 2 * r1, 2 * c0: 2 * c1] = full[2 * t0: 2 * (t0 + r1 - r0), 2 * st.gap: 2 * (st.gap + c1 - c0)]
     return out
 
 
-def _between(m8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _between(m8: np.ndarray, inside: np.ndarray, extra: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Full-resolution rows and columns of the pixels near the outline of the half-resolution mask
-    ``m8``: the 2x2 blocks of the samples with a 4-neighbour that differs, and the pixels inside
-    2x2 sample blocks that disagree."""
+    ``m8``: the 2x2 blocks of the samples with a 4-neighbour that differs (or nonzero in ``extra``,
+    uint8), and the pixels inside 2x2 sample blocks that disagree; only those whose sample is
+    nonzero in ``inside`` (uint8)."""
     dh = cv2.bitwise_xor(m8[:, :-1], m8[:, 1:])  # between (i, j) and (i, j+1)
     dv = cv2.bitwise_xor(m8[:-1], m8[1:])  # between (i, j) and (i+1, j)
     dd = np.zeros_like(m8)
@@ -426,6 +457,10 @@ def _between(m8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ds[:, 1:] |= dh
     ds[:-1] |= dv
     ds[1:] |= dv
+    if extra is not None:
+        ds |= extra
+    ds &= inside
+    dd &= inside
     r, c = _nonzero_rc(ds)
     R = ((2 * r)[:, None] + np.array([0, 0, 1, 1])).reshape(-1)
     C = ((2 * c)[:, None] + np.array([0, 1, 0, 1])).reshape(-1)
@@ -433,69 +468,86 @@ def _between(m8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate([R, 2 * r2 + 1]), np.concatenate([C, 2 * c2 + 1])
 
 
+def _partner_luma(c0: np.ndarray, c1: np.ndarray, c2: np.ndarray, yp: np.ndarray, ybe: np.ndarray,
+                  a_c: np.ndarray) -> np.ndarray:
+    """Of three candidate foreground lumas per pixel, the one whose mix with the backdrop (luma
+    ``ybe``) explains the pixel's luma ``yp`` with the coverage closest to the chroma's ``a_c``
+    (coverages clipped to [-0.5, 1.5]: a candidate on the wrong side of the backdrop loses; ties
+    go to the first). Selections by arithmetic: ``np.where`` on unpredictable masks is slow."""
+    dp, ac = yp - ybe, np.clip(a_c, -0.5, 1.5)
+    off = np.float32(1e-3) - ybe  # (a candidate equal to the backdrop: a large coverage, not a division by 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e0, e1, e2 = (np.abs(np.clip(dp / (c + off), -0.5, 1.5) - ac) for c in (c0, c1, c2))
+    b1 = e1 < e0
+    best = c0 + b1 * (c1 - c0)
+    return best + (e2 < np.minimum(e0, e1)) * (c2 - best)
+
+
 def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, bgY: np.ndarray,
-            images: np.ndarray, st: _Stack, tab: dict, p: dict) -> None:
+            images: np.ndarray, st: _Stack, tab: dict, p: dict, extra: np.ndarray | None = None) -> None:
     """Re-decide, in ``full`` (the 0/1 full-resolution stack), the pixels near the outline of the
     half-resolution mask ``m8`` (:func:`_between`) from their estimated coverage (module
-    docstring): the foreground from the samples of ``m8`` in a ``window`` of samples, the
-    backdrop's shadow / exposure factor from the samples beyond the outline's neighbours."""
-    R, Cc = _between(m8)
-    keep = st.inside[R // 2, Cc // 2] > 0  # (not the gaps: a region may touch its image's edge)
-    R, Cc = R[keep], Cc[keep]
+    docstring): the foreground from the inner samples of ``m8`` in a ``window`` of samples and the
+    full-resolution luma around the pixel, the backdrop's shadow / exposure factor from the samples
+    beyond the outline's neighbours."""
+    R, Cc = _between(m8, st.inside, extra)  # (not the gaps: a region may touch its image's edge)
     if not len(R):
         return
     w = p["window"]
     hr = R // 2
     hidx = hr * m8.shape[1] + Cc // 2
     sbg = cv2.bitwise_and(1 - cv2.dilate(m8, _square(1)), st.inside)
-    fg = cv2.bitwise_and(ycc, ycc, mask=m8)
-
-    def box(a):  # window sums (exact integers: w^2 * 255 < 2^16 for w <= 15) at the samples hidx
-        s = cv2.boxFilter(a, cv2.CV_16U if w <= 15 else cv2.CV_32F, (w, w), normalize=False,
-                          borderType=cv2.BORDER_CONSTANT)
-        return np.take(s.reshape(-1, a.shape[-1]), hidx, axis=0).astype(np.float32)
-
-    # one box filter for the foreground samples' Y, Cr, Cb sums and count, and the backdrop samples'
-    # count and sums of luma and background luma
-    F = box(cv2.merge([fg, m8, sbg, Y8 * sbg, bgY * sbg]))
-    Nb = F[:, 4:]
+    # the foreground samples weighted 1, those whose 8 neighbours are foreground too (unmixed) 10
+    wt = cv2.scaleAdd(cv2.erode(m8, _square(1), borderType=cv2.BORDER_CONSTANT, borderValue=0), 9.0, m8)
+    wyc = cv2.multiply(ycc, cv2.merge([wt, wt, wt]), dtype=cv2.CV_16U)
+    # one box filter (exact integer window sums: w^2 * 2550 < 2^16 for w <= 5) at the samples hidx:
+    # the weighted foreground samples' Y, Cr, Cb sums and weight, the backdrop samples' sums of luma
+    # and of background luma
+    u16 = [a.astype(np.uint16) for a in (wt, Y8 * sbg, bgY * sbg)]
+    F = cv2.boxFilter(cv2.merge([wyc] + u16), cv2.CV_16U if w <= 5 else cv2.CV_32F, (w, w), normalize=False,
+                      borderType=cv2.BORDER_CONSTANT)
+    F = np.take(F.reshape(-1, 6), hidx, axis=0).astype(np.float32)
     ok = F[:, 3] > 0.5
-    mean = F[:, :3] / np.maximum(F[:, 3:4], 1.0)
-    if p["texture"] > 0:  # the foreground's variance (squares as 16 bits summed in 32-bit integers)
-        S2 = cv2.boxFilter(cv2.LUT(fg, _SQUARES16), cv2.CV_32S, (w, w), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        var = np.maximum(np.take(S2.reshape(-1, 3), hidx, axis=0) / np.maximum(F[:, 3:4], 1.0) - mean * mean, 0)
-        t_y, t_c = 1.0 + var[:, 0] / p["texture"], 1.0 + (var[:, 1] + var[:, 2]) / p["texture"]
-    else:
-        t_y = t_c = 1.0
+    inv = 1.0 / np.maximum(F[:, 3], 1.0)
     # the backdrop here: the background times the shadow / exposure factor of the sure backdrop nearby
-    s = np.clip(np.where(Nb[:, 0] > 0.5, (Nb[:, 1] + 0.5) / (Nb[:, 2] + 0.5), 1.0), 0.3, 1.3)
+    s = np.clip((F[:, 4] + 0.5) / (F[:, 5] + 0.5), 0.3, 1.3)  # (1 without backdrop samples)
     H, W = images.shape[1:3]
-    g = (st.row_cam[hr] * H + 2 * st.row_img[hr] + R % 2) * W + Cc + 2 * st.col_off[hr]
+    row0 = (st.row_cam * H + 2 * st.row_img) * W + 2 * st.col_off  # (a stack row's first pixel in the images)
+    g = np.take(row0, hr) + (R % 2) * W + Cc
     px = to_ycc(np.take(images.reshape(-1, 3), g, axis=0)[None]).reshape(-1, 3).astype(np.float32)  # (one row)
     bgp = np.take(tab["ycc"], g, axis=0).astype(np.float32)
-    yf, crf, cbf = mean[:, 0], mean[:, 1] - 128.0, mean[:, 2] - 128.0
+    crf, cbf = F[:, 1] * inv - 128.0, F[:, 2] * inv - 128.0
     yp, crp, cbp = px[:, 0], px[:, 1] - 128.0, px[:, 2] - 128.0
     ybe, bre, bbe = s * bgp[:, 0], s * (bgp[:, 1] - 128.0), s * (bgp[:, 2] - 128.0)
-    dy = yf - ybe
-    a_y = (yp - ybe) / np.where(np.abs(dy) > 1e-3, dy, 1e-3)
     ecr, ecb = crf - bre, cbf - bbe
     n2 = np.maximum(ecr * ecr + ecb * ecb, 1e-3)
     a_c = ((crp - bre) * ecr + (cbp - bbe) * ecb) / n2
-    w_y = dy * dy / t_y
-    w_c = p["chroma_weight"] * n2 / t_c
-    alpha = (w_y * a_y + w_c * a_c) / np.maximum(w_y + w_c, 1e-3)
-    fidx = (R * full.shape[1] + Cc)[ok]
+    # the luma partner: the window's mean, or the darkest or brightest of the pixels around (3x3, of
+    # those re-decided here: the outline's two sides) (stripes, checks, hair: the window's mean is
+    # not the colour the outline mixes with)
+    fidx = R * full.shape[1] + Cc
+    y8 = px[:, 0].astype(np.uint8)
+    band = np.zeros(full.size, np.uint8)
+    band[fidx] = y8
+    hi = np.take(cv2.dilate(band.reshape(full.shape), _square(1)).reshape(-1), fidx).astype(np.float32)
+    band[...] = 255
+    band[fidx] = y8
+    lo = np.take(cv2.erode(band.reshape(full.shape), _square(1)).reshape(-1), fidx).astype(np.float32)
+    dy = _partner_luma(F[:, 0] * inv, lo, hi, yp, ybe, a_c) + (np.float32(1e-3) - ybe)
+    a_y = (yp - ybe) / dy
+    # each estimate weighted by its inverse variance: noise over contrast, plus the luma partner's
+    # error and the chroma's blur (4:2:0: the chroma of an outline pixel is its neighbours' too)
+    w_y = 1.0 / (p["luma_noise"] ** 2 / (dy * dy) + p["luma_bias"] ** 2)
+    w_c = 1.0 / (p["chroma_noise"] ** 2 / n2 + p["chroma_blur"] ** 2)
+    alpha = (w_y * a_y + w_c * a_c) / (w_y + w_c)
+    fidx = fidx[ok]
     alpha = alpha[ok]
-    if p["smooth"] > 0:  # the coverage image (0..255), smoothed by a Gaussian at these pixels only
+    if p["smooth"] > 0:  # the coverage image (0..255) smoothed by a Gaussian (the gaps wider than its reach)
         a = full * np.uint8(255)
         a.reshape(-1)[fidx] = np.clip(alpha * 255.0 + 0.5, 0, 255).astype(np.uint8)
         r = _smooth_radius(p)
-        k = cv2.getGaussianKernel(2 * r + 1, p["smooth"], cv2.CV_32F).reshape(-1) / np.float32(np.sqrt(255.0))
-        a = a.reshape(-1)
-        alpha = np.zeros(len(fidx), np.float32)
-        for i in range(-r, r + 1):  # (the stack's gaps are wider than r: no wrapping)
-            for j in range(-r, r + 1):
-                alpha += k[i + r] * k[j + r] * np.take(a, fidx + (i * full.shape[1] + j))
+        k = cv2.getGaussianKernel(2 * r + 1, p["smooth"], cv2.CV_32F) / np.float32(np.sqrt(255.0))
+        alpha = np.take(cv2.sepFilter2D(a, cv2.CV_32F, k, k, borderType=cv2.BORDER_CONSTANT).reshape(-1), fidx)
     full.reshape(-1)[fidx] = alpha > p["coverage"]
 
 
@@ -535,7 +587,8 @@ def check_params(params: dict[str, Any]) -> dict[str, Any]:
         raise GraphError(f"silhouette.chroma: unknown parameter(s) {sorted(bad)}; known: {sorted(DEFAULTS)}")
     p = {**DEFAULTS, **params}
     for k in ("noise_factor", "min_threshold", "max_threshold", "shadow_min", "shadow_max", "shadow_tolerance",
-              "luma_margin", "chroma_weight", "texture", "smooth", "coverage"):
+              "luma_margin", "luma_noise", "luma_bias", "chroma_noise", "chroma_blur", "smooth", "coverage",
+              "gap_chroma", "gap_luma"):
         v = p[k]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1000:
             raise GraphError(f"silhouette.chroma: {k} must be a non-negative number, got {v!r}")
@@ -555,6 +608,11 @@ def check_params(params: dict[str, Any]) -> dict[str, Any]:
         raise GraphError("silhouette.chroma: min_threshold is above max_threshold")
     if not 0 < p["shadow_min"] < 1 <= p["shadow_max"]:
         raise GraphError("silhouette.chroma: need 0 < shadow_min < 1 <= shadow_max")
+    for noise, floor in (("luma_noise", "luma_bias"), ("chroma_noise", "chroma_blur")):
+        if p[noise] == 0 and p[floor] == 0:
+            raise GraphError(f"silhouette.chroma: {noise} and {floor} cannot both be 0 (an estimate without error)")
+    if not p["gap_luma"] < 1:
+        raise GraphError(f"silhouette.chroma: gap_luma must be below 1, got {p['gap_luma']}")
     return p
 
 
@@ -566,7 +624,7 @@ class ChromaSilhouette(FrameStage):
 
     name = "silhouette.chroma"
     inputs = ("frames/image",)
-    version = "2"  # 2: half-resolution test, smoothed coverage (outputs differ from 1)
+    version = "3"  # 3: outline coverage from the luma partner chosen per pixel (outputs differ from 2)
 
     def __init__(self, **params: Any) -> None:
         super().__init__(**check_params(params))
