@@ -256,3 +256,44 @@ def test_loose_clothes_reseed_limbs_from_feet_and_hull_only(phantom_take, tracke
     *_, loose = rs.reseed_limbs(m, cp, cw, a, root, info, None, static.fit, loose_ratio=0.5)
     *_, tight = rs.reseed_limbs(m, cp, cw, a, root, info, None, static.fit)
     assert not loose.any() and tight[[4, 5]].all()
+
+
+def test_hand_check_rejects_a_false_hand(phantom_take, tracked3):
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import fitting as ft
+    from dancestream.stages import hand_check as hc
+    from dancestream.stages import labelling as lb
+    from dancestream.stages.track import anchor_positions, coarse_with_inverse, fit_checking_hands
+
+    g, mot, frames, _ = phantom_take
+    st, static, model, last = tracked3
+    m = BodyModel.from_store(model)
+    idx = lb.occupied_voxels(frames[3]["hull/occupancy"])
+    cpts, cw, _ = coarse_with_inverse(idx, g.centres(idx), static.coarse)
+    ang0, root0 = last["pose/joint_angle"], last["pose/joint_position"][0]
+    W0, o0 = m.frames(ang0, root0)
+    anchors = anchor_positions(m, W0, o0)  # where the hands are (the phantom moves little per frame)
+    assert hc.HAND_ROWS == (1, 2)
+    bad = anchors.copy()
+    bad[2] += [0.0, 0.15, -0.25]  # the left hand taken 29 cm away (a skin-like stripe, the other hand)
+    ang_b, root_b, _ = ft.fit_articulated(m, cpts, cw, ang0, root0, bad, static.fit)
+    ang_c, root_c, _, kept = fit_checking_hands(m, cpts, cw, ang0, root0, bad, static.fit, 0.04, 3)
+    assert np.all(np.isfinite(kept[:2])) and np.all(np.isnan(kept[2]))  # face and right hand kept
+    wrist = 9  # l_wrist
+    err_b = np.linalg.norm(kin_joints(m, ang_b, root_b)[wrist] - mot[3][wrist])
+    err_c = np.linalg.norm(kin_joints(m, ang_c, root_c)[wrist] - mot[3][wrist])
+    assert err_c < 0.04 and err_b > err_c + 0.03
+    # right hands are all kept
+    _, _, _, kept = fit_checking_hands(m, cpts, cw, ang0, root0, anchors, static.fit, 0.04, 3)
+    assert np.all(np.isfinite(kept))
+    # and the tracker with hand_check follows the phantom as the default does
+    st2 = EllipsoidTracker(hand_check=0.04)
+    _, _, outs = drive(st2, _context(g, mot[0], N_FRAMES), frames[:6])
+    assert joint_scores(np.array([o["pose/joint_position"] for o in outs]), mot[:6])["max_m"] < 0.06
+
+
+def kin_joints(m, ang, root):
+    from dancestream.model import kinematics as kin
+
+    W, o = m.frames(ang, root)
+    return kin.joints_from_frames(W, o, m.bone_length)

@@ -35,6 +35,7 @@ from dancestream.model import shape as shp
 from dancestream.model.body import ANCHOR_PART, ANCHORS, BodyModel, model_from_labels
 from dancestream.model.skeleton import JOINTS, PARTS, label_attrs
 from dancestream.stages import fitting as ft
+from dancestream.stages import hand_check as hc
 from dancestream.stages import hull_terms as ht
 from dancestream.stages import reseed as rs
 from dancestream.stages import init as ini
@@ -84,6 +85,9 @@ class TrackerStatic:
     velocity_torso: float | None = None  # damping of the head's, body's and waist's prediction (None: velocity)
     loose_fit: dict | None = None  # FitParams overrides for takes in loose clothes
     loose_velocity: float | None = None  # velocity_torso for takes in loose clothes
+    hand_check: float = 0.0  # > 0: hand anchors kept only within this of the hands of a fit without them (m)
+    hand_score: float = 0.0  # > 0: hand anchors dropped when their arm explains 1 + this more hull without them
+    hand_refit: int = 3  # iterations of the fit with the kept hands from the fit without them (0: the whole fit from the prediction)
 
 
 #: Loose-clothes mode (see ``EllipsoidTracker``): section/core width ratio, fit overrides, torso velocity.
@@ -307,6 +311,8 @@ class EllipsoidTracker(FoldStage):
             loose_ratio=float(g("loose_ratio", LOOSE_RATIO)),
             velocity_torso=None if g("velocity_torso") is None else float(g("velocity_torso")),
             loose_fit=dict(g("loose_fit", LOOSE_FIT)), loose_velocity=float(g("loose_velocity", LOOSE_VELOCITY)),
+            hand_check=float(g("hand_check", 0.0)), hand_refit=int(g("hand_refit", 3)),
+            hand_score=float(g("hand_score", 0.0)),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -468,7 +474,14 @@ class EllipsoidTracker(FoldStage):
         hull = ht.HullLookup.build(idx, grid, cpts)
         lines = ht.shin_lines(pts, idx, m, W0, o0) if static.feet else None
         kw = dict(feet=feet, hull=hull, lines=lines)
-        ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, anchors, static.fit, **kw)
+        if static.hand_score > 0 and np.isfinite(anchors[list(hc.HAND_ROWS)]).all(axis=1).any():
+            ang, root, info, anchors = fit_scoring_hands(m, cpts, cw, ang0, root0, anchors, static.fit, static.hand_score, **kw)
+            skin_size[~np.isfinite(anchors).all(axis=1)] = 0.0
+        elif static.hand_check > 0 and np.isfinite(anchors[list(hc.HAND_ROWS)]).all(axis=1).any():
+            ang, root, info, anchors = fit_checking_hands(m, cpts, cw, ang0, root0, anchors, static.fit, static.hand_check, static.hand_refit, **kw)
+            skin_size[~np.isfinite(anchors).all(axis=1)] = 0.0
+        else:
+            ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, anchors, static.fit, **kw)
         whole = False
         if not np.all(np.asarray(prev["pose/reseeded"]) == 1):  # at most every other frame
             ang, root, info, whole = rs.reseed_body(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
@@ -499,6 +512,46 @@ class EllipsoidTracker(FoldStage):
             "pose/reseeded": reseeded,
             **vel,
         }
+
+
+def fit_checking_hands(m: BodyModel, cpts: np.ndarray, cw: np.ndarray, ang0: np.ndarray, root0: np.ndarray, anchors: np.ndarray,
+                       params: ft.FitParams, tol: float, refit: int, **kw) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
+    """Articulated fit whose hand anchors must agree with the hull (:mod:`~dancestream.stages.hand_check`):
+    fit without the hands, keep the hands within ``tol`` of where it puts them, and (when any is
+    kept) fit again with those: ``refit`` iterations from the fit without them, or (``refit`` 0)
+    the whole fit from the prediction. Returns angles, root, info and the kept anchors."""
+    ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, hc.without_hands(anchors), params, **kw)
+    W, o = m.frames(ang, root)
+    kept, _ = hc.check_hands(m, W, o, anchors, tol)
+    if np.isfinite(kept[list(hc.HAND_ROWS)]).all(axis=1).any():
+        if refit > 0:
+            ang, root, info = ft.fit_articulated(m, cpts, cw, ang, root, kept, replace(params, n_iter=refit), **kw)
+        else:
+            ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, kept, params, **kw)
+    return ang, root, info, kept
+
+
+def fit_scoring_hands(m: BodyModel, cpts: np.ndarray, cw: np.ndarray, ang0: np.ndarray, root0: np.ndarray, anchors: np.ndarray,
+                      params: ft.FitParams, margin: float, **kw) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
+    """Articulated fit whose hand anchors must not cost the arms hull weight: fit with all
+    anchors and without the hands; a hand whose arm explains more than ``1 + margin`` times
+    more weight without it (:func:`~dancestream.stages.hand_check.arm_scores`) is dropped, and
+    with some hands dropped and some kept the fit is redone with the kept ones. Returns angles,
+    root, info and the kept anchors."""
+    ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, anchors, params, **kw)
+    ang_h, root_h, info_h = ft.fit_articulated(m, cpts, cw, ang0, root0, hc.without_hands(anchors), params, **kw)
+    s_a = hc.arm_scores(m, info, cw, params.cutoff)
+    s_h = hc.arm_scores(m, info_h, cw, params.cutoff)
+    seen = np.isfinite(anchors).all(axis=1)
+    drop = seen & np.isfinite(s_a) & (s_h > (1.0 + margin) * s_a)
+    if not drop.any():
+        return ang, root, info, anchors
+    kept = np.array(anchors, dtype=np.float64, copy=True)
+    kept[drop] = np.nan
+    if not np.isfinite(kept[list(hc.HAND_ROWS)]).all(axis=1).any():
+        return ang_h, root_h, info_h, kept
+    ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, kept, params, **kw)
+    return ang, root, info, kept
 
 
 def velocities(ang1: np.ndarray, root1: np.ndarray, ang: np.ndarray, root: np.ndarray) -> dict[str, np.ndarray]:

@@ -1,0 +1,69 @@
+"""Hand anchors checked against the hull before they may pull the arm.
+
+A skin region taken for a hand by mistake (a skin-like stripe of the top near the elbow, the
+other hand, the face) drags the wrist off the arm's voxels, and the gate of
+:func:`dancestream.stages.skin.track_robust` follows the drifting prediction, so the mistake
+persists. Here the arms are first fitted to the hull without their hands
+(:func:`dancestream.stages.fitting.fit_articulated` with the face only); a hand region is kept
+only when it lies where that fit puts the hand: within ``tol`` of the sphere of radius ``d0``
+(the frame-0 hand centroid's distance from the wrist; the hand bends at the wrist) about the
+fitted wrist. The kept hands then refine the fit.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from dancestream.model import kinematics as kin
+from dancestream.model.body import ANCHOR_PART, BodyModel
+
+#: Anchor rows that are hands (their part ends a chain: a forearm).
+_LEAVES = set(range(len(kin.PARENT_INDEX))) - set(kin.PARENT_INDEX.tolist())
+HAND_ROWS: tuple[int, ...] = tuple(k for k, i in enumerate(ANCHOR_PART) if kin.PARENT_INDEX[i] >= 0 and int(i) in _LEAVES)
+
+
+def hand_offsets(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+    """Distance ``(A,)`` (m) of each hand anchor from the sphere of radius ``d0`` about the
+    wrist of frames ``(W, o)`` (``d0``: the frame-0 hand centroid's distance from the wrist);
+    NaN for the face and for anchors not seen or without a frame-0 hand."""
+    out = np.full(len(ANCHOR_PART), np.nan)
+    for k in HAND_ROWS:
+        i = ANCHOR_PART[k]
+        s = model.skin_offset[i]
+        if not (np.all(np.isfinite(anchors[k])) and np.all(np.isfinite(s))):
+            continue
+        end = np.array([model.bone_length[i], 0.0, 0.0])
+        wrist = o[i] + W[i] @ end
+        out[k] = abs(float(np.linalg.norm(anchors[k] - wrist)) - float(np.linalg.norm(s - end)))
+    return out
+
+
+def without_hands(anchors: np.ndarray) -> np.ndarray:
+    """Copy of ``anchors`` ``(A, 3)`` with the hand rows NaN (the face kept)."""
+    out = np.array(anchors, dtype=np.float64, copy=True)
+    out[list(HAND_ROWS)] = np.nan
+    return out
+
+
+def check_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Keep the hand anchors within ``tol`` (m) of where the pose ``(W, o)`` puts the hands
+    (:func:`hand_offsets`).
+
+    Returns the anchors with the rejected hands NaN, and the ``(A,)`` bool mask of the rejected."""
+    off = hand_offsets(model, W, o, anchors)
+    rejected = np.isfinite(off) & (off > tol)
+    kept = np.array(anchors, dtype=np.float64, copy=True)
+    kept[rejected] = np.nan
+    return kept, rejected
+
+
+def arm_scores(model: BodyModel, info: dict, weight: np.ndarray, cutoff: float) -> np.ndarray:
+    """Hull weight ``(A,)`` each hand's arm (upper arm + forearm, each at most its frame-0
+    weight) explains in a fit's ``info`` (NaN for the face)."""
+    from dancestream.stages.reseed import inlier_weight, limb_score
+
+    have = inlier_weight(info["assign"], info["dist"], weight, cutoff)
+    out = np.full(len(ANCHOR_PART), np.nan)
+    for k in HAND_ROWS:
+        i = int(ANCHOR_PART[k])
+        out[k] = limb_score(model, have, int(kin.PARENT_INDEX[i]), i, capped=True)
+    return out
