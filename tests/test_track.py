@@ -297,3 +297,29 @@ def kin_joints(m, ang, root):
 
     W, o = m.frames(ang, root)
     return kin.joints_from_frames(W, o, m.bone_length)
+
+
+def test_hand_regions_must_lie_at_the_arm_end(tracked3):
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import hand_check as hc
+    from dancestream.stages import skin as sk
+    from dancestream.stages.track import anchor_positions
+
+    _, _, model, last = tracked3
+    m = BodyModel.from_store(model)
+    W, o = m.frames(last["pose/joint_angle"], last["pose/joint_position"][0])
+    hands = anchor_positions(m, W, o)
+    neck, l_elbow, l_shoulder = o[1], o[5], o[4]
+    far = l_shoulder + 1.5 * (hands[2] - l_shoulder)  # beyond the arm's reach
+    cents = np.array([hands[1], hands[2], neck + [0.0, 0.0, -0.08], l_elbow + [0.0, 0.0, 0.03], far])
+    ok = hc.hand_allowed(m, W, o, cents)
+    assert ok.shape == (3, 5) and ok[0].all()  # the face may take any region
+    assert ok[1, 0] and ok[2, 1]  # each hand its own
+    assert not ok[2, 2:].any() and not ok[1, 2]  # the neck, the elbow, out of reach
+    # and track_robust obeys the mask: the left hand's only region nearby is the elbow stripe
+    regions = sk.SkinRegions(cents[[0, 3]], np.array([50.0, 50.0]), np.full((2, 3), 200.0), [])
+    pred = hands.copy()
+    pred[2] = l_elbow + [0.0, 0.0, 0.08]
+    size0, colour0 = np.full(3, 50.0), np.full((3, 3), 200.0)
+    assert sk.track_robust(regions, pred, size0, colour0)[2] == 1
+    assert sk.track_robust(regions, pred, size0, colour0, allowed=hc.hand_allowed(m, W, o, regions.centroid))[2] == -1

@@ -67,3 +67,27 @@ def arm_scores(model: BodyModel, info: dict, weight: np.ndarray, cutoff: float) 
         i = int(ANCHOR_PART[k])
         out[k] = limb_score(model, have, int(kin.PARENT_INDEX[i]), i, capped=True)
     return out
+
+
+def hand_allowed(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.ndarray, neck: float = 0.14,
+                 elbow: float = 0.6, reach: float = 0.08) -> np.ndarray:
+    """Which skin regions (centroids ``(R, 3)``) may be each anchor's ``(A, R)`` for the
+    predicted frames ``(W, o)``: a hand's region lies at its arm's end, i.e. not within ``neck``
+    (m) of the neck joint (the skin of the neck and chin), not within ``elbow`` forearm lengths
+    of the elbow (a skin-like stripe of the sleeve), and within the arm's reach (upper arm +
+    forearm + hand + ``reach`` m) of the shoulder. The face may take any region."""
+    c = np.asarray(centroids, dtype=np.float64).reshape(-1, 3)
+    out = np.ones((len(ANCHOR_PART), len(c)), dtype=bool)
+    if len(c) == 0:
+        return out
+    d_neck = np.linalg.norm(c - o[1], axis=1)  # the Body's joint is the neck
+    for k in HAND_ROWS:
+        i = int(ANCHOR_PART[k])
+        a = int(kin.PARENT_INDEX[i])
+        s = model.skin_offset[i]
+        d0 = float(np.linalg.norm(s - [model.bone_length[i], 0.0, 0.0])) if np.all(np.isfinite(s)) else 0.0
+        ok = d_neck >= neck
+        ok &= np.linalg.norm(c - o[i], axis=1) >= elbow * model.bone_length[i]
+        ok &= np.linalg.norm(c - o[a], axis=1) <= model.bone_length[a] + model.bone_length[i] + d0 + reach
+        out[k] = ok
+    return out

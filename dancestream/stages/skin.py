@@ -344,9 +344,11 @@ def track_robust(
     sigma_size: float = 0.7,
     sigma_colour: float = 25.0,
     max_cost: float = 6.0,
+    allowed: np.ndarray | None = None,
 ) -> np.ndarray:
     """Robust: regions within ``gate`` of the predicted anchor position, scored by distance,
     log size ratio to frame 0 and RGB distance to the frame-0 colour; greedy by cost, distinct.
+    ``allowed`` ``(A, R)`` bool, optional: the regions each anchor may take.
 
     Returns the region index per anchor (-1 when no region is acceptable)."""
     A = len(predicted)
@@ -358,6 +360,8 @@ def track_robust(
     dc = np.linalg.norm(regions.colour[None, :, :] - colour0[:, None, :], axis=2)
     cost = (d / sigma_dist) ** 2 + (ls / sigma_size) ** 2 + (dc / sigma_colour) ** 2
     cost[~(d <= gate)] = np.inf
+    if allowed is not None:
+        cost[~np.asarray(allowed, dtype=bool)] = np.inf
     cost[~np.isfinite(cost)] = np.inf
     for _ in range(A):
         a, r = np.unravel_index(np.argmin(cost), cost.shape)

@@ -86,6 +86,7 @@ class TrackerStatic:
     loose_fit: dict | None = None  # FitParams overrides for takes in loose clothes
     loose_velocity: float | None = None  # velocity_torso for takes in loose clothes
     hand_check: float = 0.0  # > 0: hand anchors kept only within this of the hands of a fit without them (m)
+    hand_gate: tuple = ()  # (neck, elbow, reach) of hand_check.hand_allowed; (): off
     hand_score: float = 0.0  # > 0: hand anchors dropped when their arm explains 1 + this more hull without them
     hand_refit: int = 3  # iterations of the fit with the kept hands from the fit without them (0: the whole fit from the prediction)
 
@@ -313,6 +314,7 @@ class EllipsoidTracker(FoldStage):
             loose_fit=dict(g("loose_fit", LOOSE_FIT)), loose_velocity=float(g("loose_velocity", LOOSE_VELOCITY)),
             hand_check=float(g("hand_check", 0.0)), hand_refit=int(g("hand_refit", 3)),
             hand_score=float(g("hand_score", 0.0)),
+            hand_gate=tuple(float(v) for v in g("hand_gate", ())),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -441,7 +443,8 @@ class EllipsoidTracker(FoldStage):
         regions = sk.skin_regions(inputs["colour/surface"], inputs["colour/rgb"], grid, occupied=idx, model=skm, near=None if skm is None else predicted)
         size0 = np.array([m.skin_size[i] for i in ANCHOR_PART])
         colour0 = np.array([m.skin_colour[i] for i in ANCHOR_PART])
-        pick = sk.track_robust(regions, predicted, size0, colour0, **dict(static.anchor_gate))
+        allowed = hc.hand_allowed(m, W0, o0, regions.centroid, *static.hand_gate) if static.hand_gate else None
+        pick = sk.track_robust(regions, predicted, size0, colour0, **dict(static.anchor_gate), allowed=allowed)
         if static.reacquire and np.any(pick < 0):
             # a hand lost by the gate is searched within the arm's reach of its shoulder, by
             # size and colour only (strict: skin-like cloth makes false hands)
