@@ -62,6 +62,12 @@ def single_thread():
     return _POOL.limit(limits=1, user_api="blas")
 
 
+#: Hand anchors (recover=True): gate (neck, elbow, reach) of hand_check.hand_allowed, check
+#: against a fit without the hands (m), hands near the predicted ones kept unchecked (m).
+HAND_GATE = (0.16, 0.6, 0.08)
+HAND_CHECK = 0.05
+HAND_TRUST = 0.02
+
 @dataclass
 class TrackerStatic:
     """What ``setup`` precomputes (picklable)."""
@@ -85,10 +91,11 @@ class TrackerStatic:
     velocity_torso: float | None = None  # damping of the head's, body's and waist's prediction (None: velocity)
     loose_fit: dict | None = None  # FitParams overrides for takes in loose clothes
     loose_velocity: float | None = None  # velocity_torso for takes in loose clothes
-    hand_check: float = 0.0  # > 0: hand anchors kept only within this of the hands of a fit without them (m)
-    hand_gate: tuple = ()  # (neck, elbow, reach) of hand_check.hand_allowed; (): off
+    hand_check: float = HAND_CHECK  # > 0: hand anchors kept only within this of the hands of a fit without them (m)
+    hand_gate: tuple = HAND_GATE  # (neck, elbow, reach) of hand_check.hand_allowed; (): off
+    hand_trust: float = HAND_TRUST  # with hand_check: hands this near the predicted ones are kept unchecked (m)
     hand_score: float = 0.0  # > 0: hand anchors dropped when their arm explains 1 + this more hull without them
-    hand_refit: int = 3  # iterations of the fit with the kept hands from the fit without them (0: the whole fit from the prediction)
+    hand_refit: int = 0  # iterations of the fit with the kept hands from the fit without them (0: the whole fit from the prediction)
 
 
 #: Loose-clothes mode (see ``EllipsoidTracker``): section/core width ratio, fit overrides, torso velocity.
@@ -248,6 +255,20 @@ class EllipsoidTracker(FoldStage):
         default: skin-coloured cloth is then taken for hands too often.
     fit : dict
         Overrides of :class:`dancestream.stages.fitting.FitParams`.
+    hand_gate : (neck, elbow, reach)
+        A hand's skin region must lie at its arm's end for the predicted pose
+        (:func:`~dancestream.stages.hand_check.hand_allowed`): not within ``neck`` m of the neck
+        (its skin), not within ``elbow`` forearm lengths of the elbow (a skin-like stripe of the
+        sleeve), within the arm's reach + ``reach`` m of the shoulder; () switches it off.
+    hand_check : float
+        > 0: fit without the hands first and keep a hand only within ``hand_check`` m of where
+        that fit puts it (:func:`fit_checking_hands`); wrong hands otherwise drag the arm and
+        the gate follows the drifting prediction. ``hand_refit``: iterations of the fit with the
+        kept hands from the fit without them (0: the whole fit again from the prediction);
+        ``hand_trust``: hands within this (m) of the predicted ones skip the check (one fit).
+    hand_score : float
+        > 0 (experimental, off): drop a hand whose arm explains ``1 + hand_score`` times more
+        hull weight without it (:func:`fit_scoring_hands`).
     velocity_torso : float, optional
         Damping of the head's, body's and waist's (and the root's) prediction; default
         ``velocity``.
@@ -264,7 +285,7 @@ class EllipsoidTracker(FoldStage):
 
     name = "track.ellipsoids"
     inputs = ("hull/occupancy", "colour/rgb", "colour/surface")
-    version = "2"  # 2: limb re-seed trigger 0.5, loose-clothes mode
+    version = "3"  # 2: limb re-seed trigger 0.5, loose-clothes mode; 3: hand anchors gated and checked
 
     def outputs(self, ctx: Context) -> dict[str, Var]:
         lab = dict(label_attrs())
@@ -312,9 +333,9 @@ class EllipsoidTracker(FoldStage):
             loose_ratio=float(g("loose_ratio", LOOSE_RATIO)),
             velocity_torso=None if g("velocity_torso") is None else float(g("velocity_torso")),
             loose_fit=dict(g("loose_fit", LOOSE_FIT)), loose_velocity=float(g("loose_velocity", LOOSE_VELOCITY)),
-            hand_check=float(g("hand_check", 0.0)), hand_refit=int(g("hand_refit", 3)),
-            hand_score=float(g("hand_score", 0.0)),
-            hand_gate=tuple(float(v) for v in g("hand_gate", ())),
+            hand_check=float(g("hand_check", HAND_CHECK)), hand_refit=int(g("hand_refit", 0)),
+            hand_score=float(g("hand_score", 0.0)), hand_trust=float(g("hand_trust", HAND_TRUST)),
+            hand_gate=tuple(float(v) for v in g("hand_gate", HAND_GATE)),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -481,7 +502,7 @@ class EllipsoidTracker(FoldStage):
             ang, root, info, anchors = fit_scoring_hands(m, cpts, cw, ang0, root0, anchors, static.fit, static.hand_score, **kw)
             skin_size[~np.isfinite(anchors).all(axis=1)] = 0.0
         elif static.hand_check > 0 and np.isfinite(anchors[list(hc.HAND_ROWS)]).all(axis=1).any():
-            ang, root, info, anchors = fit_checking_hands(m, cpts, cw, ang0, root0, anchors, static.fit, static.hand_check, static.hand_refit, **kw)
+            ang, root, info, anchors = fit_checking_hands(m, cpts, cw, ang0, root0, anchors, static.fit, static.hand_check, static.hand_refit, static.hand_trust, **kw)
             skin_size[~np.isfinite(anchors).all(axis=1)] = 0.0
         else:
             ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, anchors, static.fit, **kw)
@@ -518,11 +539,18 @@ class EllipsoidTracker(FoldStage):
 
 
 def fit_checking_hands(m: BodyModel, cpts: np.ndarray, cw: np.ndarray, ang0: np.ndarray, root0: np.ndarray, anchors: np.ndarray,
-                       params: ft.FitParams, tol: float, refit: int, **kw) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
+                       params: ft.FitParams, tol: float, refit: int, trust: float = 0.0, **kw) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
     """Articulated fit whose hand anchors must agree with the hull (:mod:`~dancestream.stages.hand_check`):
     fit without the hands, keep the hands within ``tol`` of where it puts them, and (when any is
     kept) fit again with those: ``refit`` iterations from the fit without them, or (``refit`` 0)
-    the whole fit from the prediction. Returns angles, root, info and the kept anchors."""
+    the whole fit from the prediction. With ``trust`` > 0, hands all within ``trust`` of where the
+    prediction ``(ang0, root0)`` puts them are kept without the check (one fit). Returns angles,
+    root, info and the kept anchors."""
+    if trust > 0:  # hands where the prediction puts them need no check
+        W0, o0 = m.frames(ang0, root0)
+        off = hc.hand_offsets(m, W0, o0, anchors)
+        if np.all(off[np.isfinite(off)] <= trust):
+            return (*ft.fit_articulated(m, cpts, cw, ang0, root0, anchors, params, **kw), anchors)
     ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, hc.without_hands(anchors), params, **kw)
     W, o = m.frames(ang, root)
     kept, _ = hc.check_hands(m, W, o, anchors, tol)
