@@ -3,11 +3,14 @@
 A skin region taken for a hand by mistake (a skin-like stripe of the top near the elbow, the
 other hand, the face) drags the wrist off the arm's voxels, and the gate of
 :func:`dancestream.stages.skin.track_robust` follows the drifting prediction, so the mistake
-persists. Here the arms are first fitted to the hull without their hands
+persists. :func:`hand_allowed` first keeps, for each hand, only the regions at its arm's end
+(not the neck's skin, not a stripe at the elbow, within reach of the shoulder). Then the arms
+are fitted to the hull without their hands
 (:func:`dancestream.stages.fitting.fit_articulated` with the face only); a hand region is kept
 only when it lies where that fit puts the hand: within ``tol`` of the sphere of radius ``d0``
 (the frame-0 hand centroid's distance from the wrist; the hand bends at the wrist) about the
-fitted wrist. The kept hands then refine the fit.
+fitted wrist (:func:`check_hands`). The kept hands then refine the fit
+(:func:`dancestream.stages.track.fit_checking_hands`).
 """
 from __future__ import annotations
 
@@ -54,19 +57,6 @@ def check_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: np.ndar
     kept = np.array(anchors, dtype=np.float64, copy=True)
     kept[rejected] = np.nan
     return kept, rejected
-
-
-def arm_scores(model: BodyModel, info: dict, weight: np.ndarray, cutoff: float) -> np.ndarray:
-    """Hull weight ``(A,)`` each hand's arm (upper arm + forearm, each at most its frame-0
-    weight) explains in a fit's ``info`` (NaN for the face)."""
-    from dancestream.stages.reseed import inlier_weight, limb_score
-
-    have = inlier_weight(info["assign"], info["dist"], weight, cutoff)
-    out = np.full(len(ANCHOR_PART), np.nan)
-    for k in HAND_ROWS:
-        i = int(ANCHOR_PART[k])
-        out[k] = limb_score(model, have, int(kin.PARENT_INDEX[i]), i, capped=True)
-    return out
 
 
 def hand_allowed(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.ndarray, neck: float = 0.14,

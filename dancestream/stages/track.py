@@ -10,7 +10,8 @@ sections (calibrated at frame 0 so that the frame-0 pose is a fixed point), star
 constant-velocity prediction that is also the prior; the twist of round parts comes from the
 children because the tree is solved jointly; neck/spine springs, hinge knees and elbows; skin
 anchors (face point, hand-to-wrist distance) gated around the prediction and scored by size and
-colour; the feet seen near the floor anchor the shins, and under a robe the lower legs seen
+colour, a hand's region only at its arm's end and only where a fit without the hands puts it
+(:mod:`~dancestream.stages.hand_check`); the feet seen near the floor anchor the shins, and under a robe the lower legs seen
 below its hem give each shin a line (:func:`~dancestream.stages.hull_terms.shin_lines`); the knees
 bend forward only. Limbs whose fit degrades are re-seeded
 (:func:`~dancestream.stages.reseed.reseed_limbs`); when the body is lost (little of the hull
@@ -94,7 +95,6 @@ class TrackerStatic:
     hand_check: float = HAND_CHECK  # > 0: hand anchors kept only within this of the hands of a fit without them (m)
     hand_gate: tuple = HAND_GATE  # (neck, elbow, reach) of hand_check.hand_allowed; (): off
     hand_trust: float = HAND_TRUST  # with hand_check: hands this near the predicted ones are kept unchecked (m)
-    hand_score: float = 0.0  # > 0: hand anchors dropped when their arm explains 1 + this more hull without them
     hand_refit: int = 0  # iterations of the fit with the kept hands from the fit without them (0: the whole fit from the prediction)
 
 
@@ -266,9 +266,6 @@ class EllipsoidTracker(FoldStage):
         the gate follows the drifting prediction. ``hand_refit``: iterations of the fit with the
         kept hands from the fit without them (0: the whole fit again from the prediction);
         ``hand_trust``: hands within this (m) of the predicted ones skip the check (one fit).
-    hand_score : float
-        > 0 (experimental, off): drop a hand whose arm explains ``1 + hand_score`` times more
-        hull weight without it (:func:`fit_scoring_hands`).
     velocity_torso : float, optional
         Damping of the head's, body's and waist's (and the root's) prediction; default
         ``velocity``.
@@ -334,7 +331,7 @@ class EllipsoidTracker(FoldStage):
             velocity_torso=None if g("velocity_torso") is None else float(g("velocity_torso")),
             loose_fit=dict(g("loose_fit", LOOSE_FIT)), loose_velocity=float(g("loose_velocity", LOOSE_VELOCITY)),
             hand_check=float(g("hand_check", HAND_CHECK)), hand_refit=int(g("hand_refit", 0)),
-            hand_score=float(g("hand_score", 0.0)), hand_trust=float(g("hand_trust", HAND_TRUST)),
+            hand_trust=float(g("hand_trust", HAND_TRUST)),
             hand_gate=tuple(float(v) for v in g("hand_gate", HAND_GATE)),
         )
 
@@ -498,10 +495,7 @@ class EllipsoidTracker(FoldStage):
         hull = ht.HullLookup.build(idx, grid, cpts)
         lines = ht.shin_lines(pts, idx, m, W0, o0) if static.feet else None
         kw = dict(feet=feet, hull=hull, lines=lines)
-        if static.hand_score > 0 and np.isfinite(anchors[list(hc.HAND_ROWS)]).all(axis=1).any():
-            ang, root, info, anchors = fit_scoring_hands(m, cpts, cw, ang0, root0, anchors, static.fit, static.hand_score, **kw)
-            skin_size[~np.isfinite(anchors).all(axis=1)] = 0.0
-        elif static.hand_check > 0 and np.isfinite(anchors[list(hc.HAND_ROWS)]).all(axis=1).any():
+        if static.hand_check > 0 and np.isfinite(anchors[list(hc.HAND_ROWS)]).all(axis=1).any():
             ang, root, info, anchors = fit_checking_hands(m, cpts, cw, ang0, root0, anchors, static.fit, static.hand_check, static.hand_refit, static.hand_trust, **kw)
             skin_size[~np.isfinite(anchors).all(axis=1)] = 0.0
         else:
@@ -559,29 +553,6 @@ def fit_checking_hands(m: BodyModel, cpts: np.ndarray, cw: np.ndarray, ang0: np.
             ang, root, info = ft.fit_articulated(m, cpts, cw, ang, root, kept, replace(params, n_iter=refit), **kw)
         else:
             ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, kept, params, **kw)
-    return ang, root, info, kept
-
-
-def fit_scoring_hands(m: BodyModel, cpts: np.ndarray, cw: np.ndarray, ang0: np.ndarray, root0: np.ndarray, anchors: np.ndarray,
-                      params: ft.FitParams, margin: float, **kw) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
-    """Articulated fit whose hand anchors must not cost the arms hull weight: fit with all
-    anchors and without the hands; a hand whose arm explains more than ``1 + margin`` times
-    more weight without it (:func:`~dancestream.stages.hand_check.arm_scores`) is dropped, and
-    with some hands dropped and some kept the fit is redone with the kept ones. Returns angles,
-    root, info and the kept anchors."""
-    ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, anchors, params, **kw)
-    ang_h, root_h, info_h = ft.fit_articulated(m, cpts, cw, ang0, root0, hc.without_hands(anchors), params, **kw)
-    s_a = hc.arm_scores(m, info, cw, params.cutoff)
-    s_h = hc.arm_scores(m, info_h, cw, params.cutoff)
-    seen = np.isfinite(anchors).all(axis=1)
-    drop = seen & np.isfinite(s_a) & (s_h > (1.0 + margin) * s_a)
-    if not drop.any():
-        return ang, root, info, anchors
-    kept = np.array(anchors, dtype=np.float64, copy=True)
-    kept[drop] = np.nan
-    if not np.isfinite(kept[list(hc.HAND_ROWS)]).all(axis=1).any():
-        return ang_h, root_h, info_h, kept
-    ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, kept, params, **kw)
     return ang, root, info, kept
 
 
