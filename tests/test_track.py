@@ -256,3 +256,43 @@ def test_loose_clothes_reseed_limbs_from_feet_and_hull_only(phantom_take, tracke
     *_, loose = rs.reseed_limbs(m, cp, cw, a, root, info, None, static.fit, loose_ratio=0.5)
     *_, tight = rs.reseed_limbs(m, cp, cw, a, root, info, None, static.fit)
     assert not loose.any() and tight[[4, 5]].all()
+
+
+def test_torso_yaw_measures_a_turned_slice_and_pulls_the_fit(tracked3):
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import torso_yaw as ty
+    from dancestream.stages.fitting import apply_update
+
+    _, _, model, last = tracked3
+    m = BodyModel.from_store(model)
+    W, o = m.frames(last["pose/joint_angle"], last["pose/joint_position"][0])
+    rng = np.random.default_rng(0)
+    true = {1: ty.line_yaw(o, 1) + 0.3, 6: ty.line_yaw(o, 6) - 0.25}  # the hull turned away from the pose
+    pts = []
+    for part, (r, l) in ty.YAW_LINES.items():  # an elliptic slab (30 x 18 cm) under each line
+        mid = 0.5 * (o[r] + o[l])
+        u = rng.uniform(-1, 1, (6000, 3))
+        u = u[np.hypot(u[:, 0], u[:, 1]) < 1]
+        c, s = np.cos(true[part]), np.sin(true[part])
+        xy = np.stack([0.15 * u[:, 0], 0.09 * u[:, 1]], axis=1) @ np.array([[c, s], [-s, c]])
+        pts.append(np.c_[mid[:2] + xy, mid[2] - 0.02 + 0.015 * u[:, 2]])
+    yaw = ty.torso_yaws(np.concatenate(pts), m, W, o)
+    for part in ty.YAW_LINES:
+        assert abs(ty.wrap(yaw[part] - true[part])) < np.deg2rad(3)
+    assert np.isnan(np.delete(yaw, list(ty.YAW_LINES))).all()
+    # a round slice says nothing
+    disc = rng.uniform(-0.15, 0.15, (5000, 3))
+    disc = disc[np.hypot(disc[:, 0], disc[:, 1]) < 0.15] + 0.5 * (o[2] + o[4]) - [0, 0, 0.02]
+    assert np.isnan(ty.torso_yaws(disc, m, W, o)[1])
+    # Gauss-Newton on the yaw term alone: one step turns the shoulder line onto the measurement
+    H, g = np.zeros((36, 36)), np.zeros(36)
+    ty.add_yaw_term(H, g, o, np.where(np.arange(11) == 1, true[1], np.nan), 1.0)
+    step = -np.linalg.lstsq(H, g, rcond=None)[0]
+    a2, r2 = apply_update(last["pose/joint_angle"], last["pose/joint_position"][0], W, step[:3], step[3:].reshape(11, 3))
+    _, o2 = m.frames(a2, r2)
+    assert abs(ty.wrap(ty.line_yaw(o2, 1) - true[1])) < np.deg2rad(2) < abs(ty.wrap(ty.line_yaw(o, 1) - true[1]))
+    # the whole pose turned about the shoulders' midpoint keeps its shape
+    a3, r3 = ty.turn_pose(m, last["pose/joint_angle"], last["pose/joint_position"][0], 0.5)
+    W3, o3 = m.frames(a3, r3)
+    assert abs(ty.wrap(ty.line_yaw(o3, 1) - ty.line_yaw(o, 1) - 0.5)) < 1e-9
+    assert np.allclose(0.5 * (o3[2] + o3[4]), 0.5 * (o[2] + o[4]))

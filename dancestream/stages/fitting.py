@@ -21,6 +21,7 @@ from dancestream.model import kinematics as kin
 from dancestream.model import shape as shp
 from dancestream.model.body import ANCHOR_PART, BodyModel
 from dancestream.stages.hull_terms import HullLookup, add_inside_term
+from dancestream.stages.torso_yaw import add_yaw_term
 
 P = 11
 _TORSO = (1, 6)  # Body (neck joint), Waist (spine joint)
@@ -115,6 +116,8 @@ class FitParams:
     knee_min: float = 0.05  # radians: the knees bend forward only (flexion about the thigh's local y)
     knee_limit: float = 2.0  # weight of the one-sided knee limit (share of the data weight per rad^2)
     torso_guard: float = 0.0  # > 0: hull points this deep in the Body/Waist core are not the arms' (off: 1.0 helps plain takes, not kimono)
+    yaw_weight: float = 0.0  # share of the data weight per yaw_sigma^2 of a measured torso heading's error (torso_yaw; 0: off)
+    yaw_sigma: float = 0.1  # radians
 
 
 
@@ -281,6 +284,7 @@ def fit_articulated(
     feet: np.ndarray | None = None,
     hull: HullLookup | None = None,
     lines: np.ndarray | None = None,
+    yaw: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Articulated Gauss-Newton fit of the model to (coarse) hull points.
 
@@ -294,6 +298,8 @@ def fit_articulated(
         ``model.foot_anchor`` points fixed in the shins' frames.
     hull : the frame's hull; points on the parts' centre lines that fall outside it are pulled
         to the nearest hull point (the body is inside the hull).
+    yaw : (11,) measured headings of the shoulder and hip lines (NaN: none;
+        :func:`dancestream.stages.torso_yaw.torso_yaws`), weighted by ``params.yaw_weight``.
 
     Returns
     -------
@@ -424,6 +430,8 @@ def fit_articulated(
                 g += wl * Jp.T @ (Pp @ (x - lines[i]))
         if hull is not None and params.inside_weight > 0:
             add_inside_term(H, g, model, W, o, hull, params.inside_weight * wtot / params.inside_sigma**2, act, params.inside_chain)
+        if yaw is not None and params.yaw_weight > 0:
+            add_yaw_term(H, g, o, yaw, params.yaw_weight * wtot / params.yaw_sigma**2)
         # priors: stay near the previous pose; twist about the bone costs more
         lam = params.prior * wtot
         for a in range(P):

@@ -40,6 +40,7 @@ from dancestream.stages import reseed as rs
 from dancestream.stages import init as ini
 from dancestream.stages import labelling as lb
 from dancestream.stages import skin as sk
+from dancestream.stages import torso_yaw as ty
 
 P = len(PARTS)
 _TRUNK = (0, 1, 6)  # Head, Body, Waist
@@ -84,11 +85,12 @@ class TrackerStatic:
     velocity_torso: float | None = None  # damping of the head's, body's and waist's prediction (None: velocity)
     loose_fit: dict | None = None  # FitParams overrides for takes in loose clothes
     loose_velocity: float | None = None  # velocity_torso for takes in loose clothes
+    yaw_start: float = 0.0  # share of the measured torso heading's error the prediction is turned by (fit.yaw_weight > 0)
 
 
 #: Loose-clothes mode (see ``EllipsoidTracker``): section/core width ratio, fit overrides, torso velocity.
 LOOSE_RATIO = 1.6
-LOOSE_FIT = {"inside_weight": 0.02}
+LOOSE_FIT = {"inside_weight": 0.02, "yaw_weight": 0.05}
 LOOSE_VELOCITY = 0.9
 
 SKIN_VALUES = int(np.prod(sk.BINS)) + 9  # length of skin.SkinModel.to_array()
@@ -252,14 +254,20 @@ class EllipsoidTracker(FoldStage):
         (:func:`dancestream.stages.reseed.loose_limbs`; plain takes stay below 1.3): the torso
         is predicted with ``loose_velocity`` (default 0.9: under a robe the hull's torso is round
         and a spin is only followed by its momentum and the face), the fit uses ``loose_fit``
-        (default ``{"inside_weight": 0.02}``: the model stays inside the hull), and limbs are
+        (default ``{"inside_weight": 0.02, "yaw_weight": 0.05}``: the model stays inside the hull,
+        and the shoulder and hip lines follow the headings measured in horizontal slices of the
+        hull, :mod:`dancestream.stages.torso_yaw`, which also gate whole-body re-seeds), and limbs are
         re-seeded only on what the cloth cannot fake: a hand or a foot seen away from the
         model's, or a centre line outside the hull. Use it with ``skin_model=True`` (the face).
+    yaw_start : float
+        Share of the measured shoulder heading's disagreement by which the prediction is turned
+        before the fit (when ``fit.yaw_weight`` > 0; default 0: turning it fully, 1.0, lost the
+        body of kimono seed 33 at frame 57: the measurement's noise enters the velocity).
     """
 
     name = "track.ellipsoids"
     inputs = ("hull/occupancy", "colour/rgb", "colour/surface")
-    version = "2"  # 2: limb re-seed trigger 0.5, loose-clothes mode
+    version = "3"  # 2: limb re-seed trigger 0.5, loose-clothes mode; 3: loose clothes: torso heading from the hull
 
     def outputs(self, ctx: Context) -> dict[str, Var]:
         lab = dict(label_attrs())
@@ -307,6 +315,7 @@ class EllipsoidTracker(FoldStage):
             loose_ratio=float(g("loose_ratio", LOOSE_RATIO)),
             velocity_torso=None if g("velocity_torso") is None else float(g("velocity_torso")),
             loose_fit=dict(g("loose_fit", LOOSE_FIT)), loose_velocity=float(g("loose_velocity", LOOSE_VELOCITY)),
+            yaw_start=float(g("yaw_start", 0.0)),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -428,6 +437,12 @@ class EllipsoidTracker(FoldStage):
         ang0 = kin.matrix_to_rotvec(kin.rotvec_to_matrix(ang1) @ kin.rotvec_to_matrix(k * np.asarray(prev["pose/angle_velocity"])))
         root0 = root1 + kt * np.asarray(prev["pose/root_velocity"])
         W0, o0 = m.frames(ang0, root0)
+        yaw = None
+        if static.fit.yaw_weight > 0:  # the torso's heading seen in the hull (loose clothes)
+            yaw = ty.torso_yaws(pts, m, W0, o0)
+            if static.yaw_start > 0 and np.isfinite(yaw[1]):
+                ang0, root0 = ty.turn_pose(m, ang0, root0, static.yaw_start * float(ty.wrap(yaw[1] - ty.line_yaw(o0, 1))))
+                W0, o0 = m.frames(ang0, root0)
         # skin anchors: gate around the predicted positions, score size and colour
         predicted = anchor_positions(m, W0, o0)
         prev_skin = np.asarray(prev["pose/skin_position"])
@@ -468,11 +483,11 @@ class EllipsoidTracker(FoldStage):
         hull = ht.HullLookup.build(idx, grid, cpts)
         lines = ht.shin_lines(pts, idx, m, W0, o0) if static.feet else None
         kw = dict(feet=feet, hull=hull, lines=lines)
-        ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, anchors, static.fit, **kw)
+        ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, anchors, static.fit, **kw, yaw=yaw)
         whole = False
         if not np.all(np.asarray(prev["pose/reseeded"]) == 1):  # at most every other frame
             ang, root, info, whole = rs.reseed_body(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
-                                                    skin=lambda W, o: skin_agreement(m, W, o, regions), seed_angles=ang0)
+                                                    skin=lambda W, o: skin_agreement(m, W, o, regions), seed_angles=ang0, yaw=yaw)
         seen = ini.feet_observed(pts, idx, m, W0, o0, gate=np.inf) if static.feet and loose else None  # only loose limbs use it
         ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
                                                     capped=static.limb_capped, veto=static.anchor_veto,
