@@ -280,6 +280,8 @@ def test_torso_yaw_measures_a_turned_slice_and_pulls_the_fit(tracked3):
     for part in ty.YAW_LINES:
         assert abs(ty.wrap(yaw[part] - true[part])) < np.deg2rad(3)
     assert np.isnan(np.delete(yaw, list(ty.YAW_LINES))).all()
+    flipped = ty.nearest_headings(yaw + np.pi, o)  # an axis has two headings: the pose's side is kept
+    assert abs(ty.wrap(flipped[1] - true[1])) < np.deg2rad(3)
     # a round slice says nothing
     disc = rng.uniform(-0.15, 0.15, (5000, 3))
     disc = disc[np.hypot(disc[:, 0], disc[:, 1]) < 0.15] + 0.5 * (o[2] + o[4]) - [0, 0, 0.02]

@@ -16,7 +16,7 @@ from dancestream.model import kinematics as kin
 from dancestream.model.body import ANCHOR_PART, BodyModel
 from dancestream.stages.fitting import FitParams, apply_update, assign, fit_articulated
 from dancestream.stages.hull_terms import HullLookup, outside_share
-from dancestream.stages.torso_yaw import line_yaw, wrap
+from dancestream.stages.torso_yaw import line_yaw, nearest_headings, wrap
 
 P = 11
 
@@ -324,10 +324,11 @@ def reseed_body(
     best (weight explained, less the parts outside the hull, plus ``skin(W, o)``: the share
     of the skin anchors seen where the pose puts them, times a tenth of the frame-0 weight) is
     kept when it scores ``gain`` times better. With ``yaw`` (the torso's headings measured in
-    the hull, :func:`dancestream.stages.torso_yaw.torso_yaws`) the candidates are fitted with
-    them too, and those whose shoulder line ends more than ``yaw_gate`` from the measured
-    heading are dropped (a lost body is not a turned one). Returns angles, root, info and
-    whether the body was re-seeded."""
+    the hull, :func:`dancestream.stages.torso_yaw.torso_yaws`; axes, modulo a half turn) the
+    candidates are fitted with them too, each to the heading nearest its own, and those whose
+    shoulder line ends more than ``yaw_gate`` from the measured axis are dropped; a candidate
+    turned by a half turn stays (the skin term tells front from back). Returns angles, root,
+    info and whether the body was re-seeded."""
     have = inlier_weight(info["assign"], info["dist"], weight, params.cutoff)
     W, o = model.frames(angles, root)
     if not body_lost(model, W, o, have, hull, lost_ratio):
@@ -351,9 +352,12 @@ def reseed_body(
     s0 = score(angles, root, info)
     best = (s0 + (gain - 1.0) * abs(s0), angles, root, info)
     for a2, r2 in cands:
-        a2, r2, inf2 = fit_articulated(model, pts, weight, a2, r2, None, replace(params, n_iter=4, inside_chain=True, inside_weight=params.reseed_inside_weight), feet=feet, hull=hull, lines=lines, yaw=yaw)
-        if yaw is not None and np.isfinite(yaw[1]) and abs(wrap(line_yaw(model.frames(a2, r2)[1], 1) - yaw[1])) > yaw_gate:
-            continue
+        y2 = None if yaw is None else nearest_headings(yaw, model.frames(a2, r2)[1])
+        a2, r2, inf2 = fit_articulated(model, pts, weight, a2, r2, None, replace(params, n_iter=4, inside_chain=True, inside_weight=params.reseed_inside_weight), feet=feet, hull=hull, lines=lines, yaw=y2)
+        if y2 is not None and np.isfinite(y2[1]):
+            d = abs(float(wrap(line_yaw(model.frames(a2, r2)[1], 1) - y2[1])))
+            if min(d, np.pi - d) > yaw_gate:
+                continue
         s2 = score(a2, r2, inf2)
         if s2 > best[0]:
             best = (s2, a2, r2, inf2)

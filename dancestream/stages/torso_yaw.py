@@ -9,6 +9,7 @@ shoulder line and of the hip line, up to a half turn, which the predicted pose r
 * :func:`slice_axis` — principal axis of a thin horizontal slice of points around a centre.
 * :func:`torso_yaws` — measured headings of the Body's shoulder line and the Waist's hip line.
 * :func:`line_yaw` — the heading of such a line in a posed model.
+* :func:`nearest_headings` — a measured axis's heading nearest a pose's (the half-turn ambiguity).
 """
 from __future__ import annotations
 
@@ -66,11 +67,21 @@ def torso_yaws(pts: np.ndarray, model: BodyModel, W: np.ndarray, o: np.ndarray, 
         axis, ratio = slice_axis(pts, mid, float(mid[2]) - drop, radius=radius)
         if not np.isfinite(axis) or ratio < min_ratio:
             continue
-        cur = line_yaw(o, part)
-        d = float(wrap(axis - cur))
-        if abs(d) > np.pi / 2:
-            d -= np.sign(d) * np.pi
-        out[part] = cur + d
+        out[part] = axis
+    return nearest_headings(out, o)
+
+
+def nearest_headings(yaw: np.ndarray, o: np.ndarray) -> np.ndarray:
+    """Headings ``yaw`` (11,) of measured axes (modulo pi) turned by a half turn where that
+    brings them nearer the lines of the pose with joints ``o``."""
+    out = np.array(yaw, dtype=np.float64)
+    for part in YAW_LINES:
+        if np.isfinite(out[part]):
+            cur = line_yaw(o, part)
+            d = float(wrap(out[part] - cur))
+            if abs(d) > np.pi / 2:
+                d -= np.sign(d) * np.pi
+            out[part] = cur + d
     return out
 
 
