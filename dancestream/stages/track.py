@@ -90,7 +90,7 @@ class TrackerStatic:
 
 #: Loose-clothes mode (see ``EllipsoidTracker``): section/core width ratio, fit overrides, torso velocity.
 LOOSE_RATIO = 1.6
-LOOSE_FIT = {"inside_weight": 0.02, "yaw_weight": 0.05}
+LOOSE_FIT = {"inside_weight": 0.02}
 LOOSE_VELOCITY = 0.9
 
 SKIN_VALUES = int(np.prod(sk.BINS)) + 9  # length of skin.SkinModel.to_array()
@@ -254,9 +254,11 @@ class EllipsoidTracker(FoldStage):
         (:func:`dancestream.stages.reseed.loose_limbs`; plain takes stay below 1.3): the torso
         is predicted with ``loose_velocity`` (default 0.9: under a robe the hull's torso is round
         and a spin is only followed by its momentum and the face), the fit uses ``loose_fit``
-        (default ``{"inside_weight": 0.02, "yaw_weight": 0.05}``: the model stays inside the hull,
-        and the shoulder and hip lines follow the headings measured in horizontal slices of the
-        hull, :mod:`dancestream.stages.torso_yaw`, which also gate whole-body re-seeds), and limbs are
+        (default ``{"inside_weight": 0.02}``: the model stays inside the hull; with
+        ``"yaw_weight": 0.05`` the shoulder and hip lines also follow the headings measured in
+        horizontal slices of the hull, :mod:`dancestream.stages.torso_yaw`, which then gate
+        whole-body re-seeds: spins followed on tuning seeds 33/34, but 300-frame validation seed 6
+        got worse, 59.6 -> 50.2 % labels, 20.6 -> 26.4 cm, so off by default), and limbs are
         re-seeded only on what the cloth cannot fake: a hand or a foot seen away from the
         model's, or a centre line outside the hull. Use it with ``skin_model=True`` (the face).
     yaw_start : float
@@ -267,7 +269,7 @@ class EllipsoidTracker(FoldStage):
 
     name = "track.ellipsoids"
     inputs = ("hull/occupancy", "colour/rgb", "colour/surface")
-    version = "3"  # 2: limb re-seed trigger 0.5, loose-clothes mode; 3: loose clothes: torso heading from the hull
+    version = "2"  # 2: limb re-seed trigger 0.5, loose-clothes mode
 
     def outputs(self, ctx: Context) -> dict[str, Var]:
         lab = dict(label_attrs())
