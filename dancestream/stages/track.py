@@ -42,6 +42,7 @@ from dancestream.stages import reseed as rs
 from dancestream.stages import init as ini
 from dancestream.stages import labelling as lb
 from dancestream.stages import skin as sk
+from dancestream.stages import torso_yaw as ty
 
 P = len(PARTS)
 _TRUNK = (0, 1, 6)  # Head, Body, Waist
@@ -96,6 +97,7 @@ class TrackerStatic:
     hand_gate: tuple = HAND_GATE  # (neck, elbow, reach) of hand_check.hand_allowed; (): off
     hand_trust: float = HAND_TRUST  # with hand_check: hands this near the predicted ones are kept unchecked (m)
     hand_refit: int = 0  # iterations of the fit with the kept hands from the fit without them (0: the whole fit from the prediction)
+    yaw_start: float = 0.0  # share of the measured torso heading's error the prediction is turned by (fit.yaw_weight > 0)
 
 
 #: Loose-clothes mode (see ``EllipsoidTracker``): section/core width ratio, fit overrides, torso velocity.
@@ -275,9 +277,17 @@ class EllipsoidTracker(FoldStage):
         (:func:`dancestream.stages.reseed.loose_limbs`; plain takes stay below 1.3): the torso
         is predicted with ``loose_velocity`` (default 0.9: under a robe the hull's torso is round
         and a spin is only followed by its momentum and the face), the fit uses ``loose_fit``
-        (default ``{"inside_weight": 0.02}``: the model stays inside the hull), and limbs are
+        (default ``{"inside_weight": 0.02}``: the model stays inside the hull; with
+        ``"yaw_weight": 0.05`` the shoulder and hip lines also follow the headings measured in
+        horizontal slices of the hull, :mod:`dancestream.stages.torso_yaw`, which then gate
+        whole-body re-seeds: spins followed on tuning seeds 33/34, but 300-frame validation seed 6
+        got worse, 59.6 -> 50.2 % labels, 20.6 -> 26.4 cm, so off by default), and limbs are
         re-seeded only on what the cloth cannot fake: a hand or a foot seen away from the
         model's, or a centre line outside the hull. Use it with ``skin_model=True`` (the face).
+    yaw_start : float
+        Share of the measured shoulder heading's disagreement by which the prediction is turned
+        before the fit (when ``fit.yaw_weight`` > 0; default 0: turning it fully, 1.0, lost the
+        body of kimono seed 33 at frame 57: the measurement's noise enters the velocity).
     """
 
     name = "track.ellipsoids"
@@ -333,6 +343,7 @@ class EllipsoidTracker(FoldStage):
             hand_check=float(g("hand_check", HAND_CHECK)), hand_refit=int(g("hand_refit", 0)),
             hand_trust=float(g("hand_trust", HAND_TRUST)),
             hand_gate=tuple(float(v) for v in g("hand_gate", HAND_GATE)),
+            yaw_start=float(g("yaw_start", 0.0)),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -454,6 +465,12 @@ class EllipsoidTracker(FoldStage):
         ang0 = kin.matrix_to_rotvec(kin.rotvec_to_matrix(ang1) @ kin.rotvec_to_matrix(k * np.asarray(prev["pose/angle_velocity"])))
         root0 = root1 + kt * np.asarray(prev["pose/root_velocity"])
         W0, o0 = m.frames(ang0, root0)
+        yaw = None
+        if static.fit.yaw_weight > 0:  # the torso's heading seen in the hull (loose clothes)
+            yaw = ty.torso_yaws(pts, m, W0, o0)
+            if static.yaw_start > 0 and np.isfinite(yaw[1]):
+                ang0, root0 = ty.turn_pose(m, ang0, root0, static.yaw_start * float(ty.wrap(yaw[1] - ty.line_yaw(o0, 1))))
+                W0, o0 = m.frames(ang0, root0)
         # skin anchors: gate around the predicted positions, score size and colour
         predicted = anchor_positions(m, W0, o0)
         prev_skin = np.asarray(prev["pose/skin_position"])
@@ -496,14 +513,14 @@ class EllipsoidTracker(FoldStage):
         lines = ht.shin_lines(pts, idx, m, W0, o0) if static.feet else None
         kw = dict(feet=feet, hull=hull, lines=lines)
         if static.hand_check > 0 and np.isfinite(anchors[list(hc.HAND_ROWS)]).all(axis=1).any():
-            ang, root, info, anchors = fit_checking_hands(m, cpts, cw, ang0, root0, anchors, static.fit, static.hand_check, static.hand_refit, static.hand_trust, **kw)
+            ang, root, info, anchors = fit_checking_hands(m, cpts, cw, ang0, root0, anchors, static.fit, static.hand_check, static.hand_refit, static.hand_trust, **kw, yaw=yaw)
             skin_size[~np.isfinite(anchors).all(axis=1)] = 0.0
         else:
-            ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, anchors, static.fit, **kw)
+            ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, anchors, static.fit, **kw, yaw=yaw)
         whole = False
         if not np.all(np.asarray(prev["pose/reseeded"]) == 1):  # at most every other frame
             ang, root, info, whole = rs.reseed_body(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
-                                                    skin=lambda W, o: skin_agreement(m, W, o, regions), seed_angles=ang0)
+                                                    skin=lambda W, o: skin_agreement(m, W, o, regions), seed_angles=ang0, yaw=yaw)
         seen = ini.feet_observed(pts, idx, m, W0, o0, gate=np.inf) if static.feet and loose else None  # only loose limbs use it
         ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
                                                     capped=static.limb_capped, veto=static.anchor_veto,
