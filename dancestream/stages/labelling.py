@@ -74,19 +74,24 @@ def keep_largest(box: Box, labels: np.ndarray, fixed: np.ndarray | None = None) 
     nearest connected label (:func:`grow_into`); voxels unreachable keep the nearest label."""
     lab = labels.copy()
     local = box.local
+    # each part's voxels in increasing order (one stable sort instead of a pass per part)
+    order = np.argsort(lab, kind="stable")
+    starts = np.searchsorted(lab[order], np.arange(1, N_PARTS + 2))
     for p in range(1, N_PARTS + 1):
-        sel = np.flatnonzero(lab == p)
+        sel = order[starts[p - 1] : starts[p]]
         if len(sel) == 0:
             continue
         l = local[sel]
         lo = l.min(axis=0)
-        sub = np.zeros(tuple(l.max(axis=0) - lo + 1), dtype=bool)
+        shape = tuple(int(v) for v in l.max(axis=0) - lo + 1)
         ll = l - lo
-        sub[ll[:, 0], ll[:, 1], ll[:, 2]] = True
-        comp, n = ndimage.label(sub)
+        flat = (ll[:, 0] * shape[1] + ll[:, 1]) * shape[2] + ll[:, 2]
+        sub = np.zeros(shape[0] * shape[1] * shape[2], dtype=bool)
+        sub[flat] = True
+        comp, n = ndimage.label(sub.reshape(shape))
         if n <= 1:
             continue
-        c = comp[ll[:, 0], ll[:, 1], ll[:, 2]]
+        c = comp.reshape(-1)[flat]
         sizes = np.bincount(c, minlength=n + 1)
         sizes[0] = 0
         drop = c != int(np.argmax(sizes))
@@ -96,12 +101,69 @@ def keep_largest(box: Box, labels: np.ndarray, fixed: np.ndarray | None = None) 
     lab = grow_into(box, lab)
     left = lab == 0
     if left.any() and (~left).any():
-        lab[left] = lab[_nearest_labelled(box, left, margin=8)]
+        got = _nearest_label_local(box, lab, left, margin=8)
+        if got is None:
+            lab[left] = lab[_nearest_labelled(box, left, margin=8)]
+        else:
+            tied = got == 0  # equally near voxels of different parts: the KD-tree decides
+            if tied.any():
+                got[tied] = lab[_nearest_labelled(box, left, margin=8, only=tied)]
+            lab[left] = got
     return lab
 
 
-def _nearest_labelled(box: Box, left: np.ndarray, margin: int) -> np.ndarray:
-    """Index of the nearest voxel not in ``left`` for every voxel in ``left`` (exact).
+def _ball_offsets(margin: int) -> tuple[np.ndarray, np.ndarray]:
+    """Integer offsets ``(B, 3)`` within Euclidean distance ``margin``, by squared distance
+    ``(B,)`` (ascending)."""
+    r = np.arange(-margin, margin + 1)
+    off = np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
+    d2 = (off * off).sum(axis=1)
+    order = np.argsort(d2, kind="stable")
+    off, d2 = off[order], d2[order]
+    keep = d2 <= margin * margin
+    return off[keep], d2[keep]
+
+
+_BALLS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _nearest_label_local(box: Box, lab: np.ndarray, left: np.ndarray, margin: int, max_queries: int = 512) -> np.ndarray | None:
+    """Label of the nearest labelled voxel for every voxel in ``left``, 0 where its nearest
+    labelled voxels (at the same distance) carry different labels (:func:`_nearest_labelled`'s
+    KD-tree then picks one); None when a query has no labelled voxel within ``margin`` or there
+    are more than ``max_queries``. A scan of the ball of offsets around each of the few
+    queries, cheaper than a KD-tree of the labelled voxels near them."""
+    nq = int(left.sum())
+    if nq > max_queries:
+        return None
+    if margin not in _BALLS:
+        _BALLS[margin] = _ball_offsets(margin)
+    off, d2 = _BALLS[margin]
+    q = box.local[left]
+    lo = q.min(axis=0) - margin
+    hi = q.max(axis=0) + margin
+    # the labels of the box around the queries, zero outside the grid box
+    sub = np.zeros(tuple(hi - lo + 1), dtype=np.uint8)
+    src_lo = np.maximum(lo, 0)
+    src_hi = np.minimum(hi + 1, np.array(box.shape))
+    full = box.dense(np.where(left, 0, lab).astype(np.uint8))
+    sub[tuple(slice(a - l, b - l) for a, b, l in zip(src_lo, src_hi, lo))] = full[tuple(slice(a, b) for a, b in zip(src_lo, src_hi))]
+    p = (q - lo)[:, None, :] + off[None, :, :]
+    vals = sub[p[..., 0], p[..., 1], p[..., 2]]  # (Q, B), offsets by distance
+    has = vals > 0
+    if not has.any(axis=1).all():
+        return None
+    first = np.argmax(has, axis=1)
+    best = d2[first]
+    tied = has & (d2[None, :] == best[:, None])
+    lab0 = vals[np.arange(nq), first]
+    lab0[np.any(tied & (vals != lab0[:, None]), axis=1)] = 0
+    return lab0
+
+
+def _nearest_labelled(box: Box, left: np.ndarray, margin: int, only: np.ndarray | None = None) -> np.ndarray:
+    """Index of the nearest voxel not in ``left`` for every voxel in ``left`` (exact), or for
+    the voxels of ``left`` selected by ``only`` (a mask over them; the same answers).
 
     Labelled voxels within ``margin`` of the bounding box of ``left`` answer the queries they
     answer within ``margin``; the rest query the labelled set's boundary (the nearest voxel of a
@@ -109,6 +171,8 @@ def _nearest_labelled(box: Box, left: np.ndarray, margin: int) -> np.ndarray:
     local = box.local
     q = local[left]
     lo, hi = q.min(axis=0) - margin, q.max(axis=0) + margin
+    if only is not None:
+        q = q[only]
     near = np.flatnonzero(~left & np.all((local >= lo) & (local <= hi), axis=1))
     out = np.full(len(q), -1, dtype=np.int64)
     if len(near):
