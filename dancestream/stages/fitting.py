@@ -20,6 +20,7 @@ import numpy as np
 from dancestream.model import kinematics as kin
 from dancestream.model import shape as shp
 from dancestream.model.body import ANCHOR_PART, BodyModel
+from dancestream.stages import fit_kernels as fk
 from dancestream.stages.hull_terms import HullLookup, add_inside_term
 
 P = 11
@@ -183,7 +184,7 @@ def cores(model: BodyModel, W: np.ndarray, o: np.ndarray) -> tuple[np.ndarray, n
 
 def core_distances(pts: np.ndarray, Ws: np.ndarray, os_: np.ndarray, secs: np.ndarray) -> np.ndarray:
     """Normalised capsule distance ``(N, S)`` of points to every section."""
-    return np.stack([shp.section_distance(pts, Ws[s], os_[s], secs[s]) for s in range(len(secs))], axis=1)
+    return fk.core_distances(pts, Ws, os_, secs)
 
 
 _ARMS = (2, 3, 4, 5)
@@ -319,44 +320,7 @@ def fit_articulated(
         keep = dist < cut
         H = np.zeros((3 + 3 * P, 3 + 3 * P))
         g = np.zeros(3 + 3 * P)
-        for k in range(len(secs)):
-            sel = np.flatnonzero(keep & (sidx == k))
-            if len(sel) == 0:
-                continue
-            i, Wk, ok = parts[k], Ws[k], os_[k]
-            p = pts[sel]
-            v = p - ok
-            q = v @ Wk
-            e, G = _section_residuals(q, secs[k], *flags[k])
-            w = weight[sel] * np.clip(1.0 - (dist[sel] / cut) ** 2, 0.0, None) ** 2
-            if i == 0:
-                w = w * params.head_gain
-            n = len(sel)
-            chain = kin.CHAIN[i]
-            cols = np.concatenate([np.arange(3)] + [np.arange(3 + 3 * a, 6 + 3 * a) for a in chain])
-            # residual row r depends on q through u_r = W G_r: d e_r/dt = -u_r and
-            # d e_r/d delta_a = u_r x (p - o_a) = u_r x v + u_r x (o_i - o_a)
-            J = np.zeros((n, 3, len(cols)))
-            for r in range(3):
-                if r == 0:
-                    g0 = G[:, 0, 0]
-                    if not np.any(g0):
-                        continue
-                    u = Wk[:, 0]
-                    J[:, 0, 0:3] = -g0[:, None] * u
-                    cu = _cross(u, v)
-                    for c, a in enumerate(chain):
-                        J[:, 0, 3 + 3 * c : 6 + 3 * c] = g0[:, None] * (cu + _cross(u, ok - o[a]))
-                else:
-                    u = Wk @ G[0, r]
-                    J[:, r, 0:3] = -u
-                    cu = _cross(u, v)
-                    for c, a in enumerate(chain):
-                        J[:, r, 3 + 3 * c : 6 + 3 * c] = cu + _cross(u, ok - o[a])
-            Jr = J.reshape(3 * n, -1)
-            Jw = Jr * np.repeat(w, 3)[:, None]
-            H[np.ix_(cols, cols)] += Jw.T @ Jr
-            g[cols] += Jw.T @ e.reshape(-1)
+        fk.add_section_terms(H, g, pts, weight, dist, sidx, keep, cut, parts, Ws, os_, secs, flags, o, params.head_gain)
         # skin anchors. Face: a point fixed on the head sits on the observed centroid. Hands: the
         # hand bends at the wrist, so only the wrist's distance to the hand centroid is kept.
         if anchors is not None:
