@@ -236,6 +236,43 @@ def learn_skin_model(
     return SkinModel(llr, mean, cov, float(np.sum(sel & face)), float(min(hands)), float(prior))
 
 
+#: The 13 neighbour offsets of the 26-neighbourhood that come later in C order.
+_LATER26 = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1) if (a, b, c) > (0, 0, 0)])
+
+
+def components26(idx: np.ndarray) -> tuple[np.ndarray, int]:
+    """26-connected components of a sparse voxel set ``idx`` ``(N, 3)`` (distinct voxels):
+    component ``(N,)`` (1..n) of each voxel and their number ``n``, numbered as
+    ``ndimage.label`` numbers them on a dense box (by each component's first voxel in C
+    order), without the box (the surface's skin voxels fill a small share of theirs)."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(idx)
+    lo = idx.min(axis=0) - 1
+    loc = idx - lo
+    sh = loc.max(axis=0) + 2
+    flat = (loc[:, 0] * sh[1] + loc[:, 1]) * sh[2] + loc[:, 2]
+    order = np.argsort(flat)
+    fs = flat[order]  # C order of the voxels: neighbours found by search, edges on sorted positions
+    src, dst = [], []
+    for d in _LATER26:
+        f2 = fs + (d[0] * sh[1] + d[1]) * sh[2] + d[2]
+        pos = np.minimum(np.searchsorted(fs, f2), n - 1)
+        hit = np.flatnonzero(fs[pos] == f2)
+        src.append(hit)
+        dst.append(pos[hit])
+    src, dst = np.concatenate(src), np.concatenate(dst)
+    graph = csr_matrix((np.ones(len(src), dtype=np.int8), (src, dst)), shape=(n, n))
+    nc, lab = connected_components(graph, directed=False)
+    _, first = np.unique(lab, return_index=True)  # each component's first voxel in C order
+    rank = np.empty(nc, dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(1, nc + 1)
+    out = np.empty(n, dtype=np.int64)
+    out[order] = rank[lab]
+    return out, int(nc)
+
+
 def skin_regions(
     surface: np.ndarray,
     rgb: np.ndarray,
@@ -291,12 +328,7 @@ def skin_regions(
     idx, col = idx[m], col[m]
     if len(idx) == 0:
         return empty
-    lo = idx.min(axis=0)
-    loc = idx - lo
-    dense = np.zeros(tuple(loc.max(axis=0) + 1), dtype=bool)
-    dense[loc[:, 0], loc[:, 1], loc[:, 2]] = True
-    comp, n = ndimage.label(dense, structure=np.ones((3, 3, 3), dtype=bool))
-    c = comp[loc[:, 0], loc[:, 1], loc[:, 2]]
+    c, n = components26(idx)
     order = np.argsort(c, kind="stable")
     starts = np.searchsorted(c[order], np.arange(1, n + 2))
     cents, sizes, cols, vox = [], [], [], []
