@@ -513,8 +513,17 @@ def velocities(ang1: np.ndarray, root1: np.ndarray, ang: np.ndarray, root: np.nd
 def coarse_with_inverse(idx: np.ndarray, pts: np.ndarray, factor: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Block-averaged points, their voxel counts, and the block of every voxel."""
     key = idx // factor
-    flat = (key[:, 0] * 4096 + key[:, 1]) * 4096 + key[:, 2]
-    _, inv = np.unique(flat, return_inverse=True)
+    span = key.max(axis=0) + 1
+    if int(np.prod(span)) <= max(1 << 22, 4 * len(idx)):
+        # blocks numbered in C order through a dense occupancy of the block grid (what
+        # np.unique's sort of the block keys gives, without the sort)
+        flat = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
+        occ = np.zeros(int(np.prod(span)), dtype=bool)
+        occ[flat] = True
+        inv = (np.cumsum(occ) - 1)[flat]
+    else:
+        flat = (key[:, 0] * 4096 + key[:, 1]) * 4096 + key[:, 2]
+        _, inv = np.unique(flat, return_inverse=True)
     cnt = np.bincount(inv).astype(np.float64)
     c = np.stack([np.bincount(inv, weights=pts[:, k]) for k in range(3)], axis=1) / cnt[:, None]
     return c, cnt, inv
