@@ -127,7 +127,7 @@ def _frame_inputs(grid, inputs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.n
 
 def _dense(grid, idx: np.ndarray, values: np.ndarray) -> np.ndarray:
     out = np.zeros(grid.shape, dtype=np.uint8)
-    out[idx[:, 0], idx[:, 1], idx[:, 2]] = values
+    out.reshape(-1)[np.ravel_multi_index(idx.T, grid.shape)] = values  # flat: cheaper than 3-d indices
     return out
 
 
