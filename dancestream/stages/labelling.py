@@ -20,7 +20,12 @@ def occupied_voxels(occ: np.ndarray) -> np.ndarray:
     """Grid indices ``(N, 3)`` of the True voxels of a dense ``(X, Y, Z)`` array (C order)."""
     occ = np.asarray(occ)
     flat = np.flatnonzero(occ)  # one pass over the grid (cheaper than a bounding box first)
-    return np.stack(np.unravel_index(flat, occ.shape), axis=1).astype(np.int64)
+    if occ.ndim != 3:
+        return np.stack(np.unravel_index(flat, occ.shape), axis=1).astype(np.int64)
+    _, ny, nz = occ.shape
+    row, z = np.divmod(flat, nz)  # np.unravel_index's result, twice as fast
+    x, y = np.divmod(row, ny)
+    return np.stack([x, y, z], axis=1).astype(np.int64, copy=False)
 
 
 class Box:
