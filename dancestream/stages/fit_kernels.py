@@ -76,7 +76,7 @@ def add_section_terms(
         i, Wk, ok = parts[k], Ws[k], os_[k]
         start, end = flags[k]
         av, bv, cy, cz, ry, rz, re, ty, tz, phi, rb = secs[k]
-        v = pts[sel] - ok
+        v = np.take(pts, sel, axis=0) - ok
         q = v @ Wk
         n = len(sel)
         c, s = np.cos(phi), np.sin(phi)

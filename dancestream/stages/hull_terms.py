@@ -35,8 +35,10 @@ class HullLookup:
     @classmethod
     def build(cls, idx: np.ndarray, grid, pts: np.ndarray) -> "HullLookup":
         lo = idx.min(axis=0)
-        occ = np.zeros(tuple(idx.max(axis=0) - lo + 1), dtype=bool)
-        occ[idx[:, 0] - lo[0], idx[:, 1] - lo[1], idx[:, 2] - lo[2]] = True
+        shape = tuple(int(v) for v in idx.max(axis=0) - lo + 1)
+        occ = np.zeros(shape, dtype=bool)
+        loc = idx - lo
+        occ.reshape(-1)[(loc[:, 0] * shape[1] + loc[:, 1]) * shape[2] + loc[:, 2]] = True  # flat: cheaper than 3-d indices
         return cls(grid.centres(lo[None])[0], float(grid.voxel), occ, pts)
 
     @property
@@ -78,13 +80,16 @@ def shin_lines(pts: np.ndarray, idx: np.ndarray, model: BodyModel, W: np.ndarray
         sel = np.flatnonzero(pts[:, 2] < z0 + h)
         if len(sel) < min_points:
             return None
-        loc = idx[sel] - idx[sel].min(axis=0)
-        dense = np.zeros(tuple(loc.max(axis=0) + 1), dtype=bool)
-        dense[loc[:, 0], loc[:, 1], loc[:, 2]] = True
-        comp, n = ndimage.label(dense)
+        loc = np.take(idx, sel, axis=0)
+        loc -= loc.min(axis=0)
+        shape = tuple(int(v) for v in loc.max(axis=0) + 1)
+        flat = (loc[:, 0] * shape[1] + loc[:, 1]) * shape[2] + loc[:, 2]  # flat box indices: cheaper than 3-d ones
+        dense = np.zeros(shape[0] * shape[1] * shape[2], dtype=bool)
+        dense[flat] = True
+        comp, n = ndimage.label(dense.reshape(shape))
         if n < 2:
             return None
-        c = comp[loc[:, 0], loc[:, 1], loc[:, 2]]
+        c = np.take(comp.reshape(-1), flat)
         sizes = np.bincount(c, minlength=n + 1)
         sizes[0] = 0
         big = np.argsort(sizes)[::-1][:2]

@@ -50,17 +50,19 @@ def grow_into(box: Box, labels: np.ndarray, mask: np.ndarray | None = None, max_
     """Give undecided voxels (label 0, restricted to ``mask``) the label reached first through
     6-connected occupied voxels (majority of decided neighbours at each layer)."""
     lab = labels.copy()
-    dense = box.dense(lab)
+    dense = box.dense(lab).reshape(-1)  # flat: neighbours are constant offsets
+    sy, sz = box.shape[1] * box.shape[2], box.shape[2]
+    steps = [int(d[0] * sy + d[1] * sz + d[2]) for d in _NB6]
     todo = np.flatnonzero(lab == 0) if mask is None else np.flatnonzero((lab == 0) & mask)
+    loc = np.take(box.local, todo, axis=0)
+    flat = loc[:, 0] * sy + loc[:, 1] * sz + loc[:, 2]
     for _ in range(max_iter):
         if len(todo) == 0:
             break
-        loc = box.local[todo]
         counts = np.zeros((len(todo), N_PARTS + 1), dtype=np.int32)
         rows = np.arange(len(todo))
-        for d in _NB6:
-            n = loc + d
-            nl = dense[n[:, 0], n[:, 1], n[:, 2]]
+        for st in steps:
+            nl = np.take(dense, flat + st)
             counts[rows, nl] += 1
         counts[:, 0] = 0
         best = np.argmax(counts, axis=1)
@@ -69,8 +71,9 @@ def grow_into(box: Box, labels: np.ndarray, mask: np.ndarray | None = None, max_
             break
         sel = todo[got]
         lab[sel] = best[got]
-        dense[box.local[sel, 0], box.local[sel, 1], box.local[sel, 2]] = best[got]
+        dense[flat[got]] = best[got]
         todo = todo[~got]
+        flat = flat[~got]
     return lab
 
 
@@ -86,7 +89,7 @@ def keep_largest(box: Box, labels: np.ndarray, fixed: np.ndarray | None = None) 
         sel = order[starts[p - 1] : starts[p]]
         if len(sel) == 0:
             continue
-        l = local[sel]
+        l = np.take(local, sel, axis=0)
         lo = l.min(axis=0)
         shape = tuple(int(v) for v in l.max(axis=0) - lo + 1)
         ll = l - lo
@@ -96,7 +99,7 @@ def keep_largest(box: Box, labels: np.ndarray, fixed: np.ndarray | None = None) 
         comp, n = ndimage.label(sub.reshape(shape))
         if n <= 1:
             continue
-        c = comp.reshape(-1)[flat]
+        c = np.take(comp.reshape(-1), flat)
         sizes = np.bincount(c, minlength=n + 1)
         sizes[0] = 0
         drop = c != int(np.argmax(sizes))
