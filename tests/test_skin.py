@@ -171,3 +171,15 @@ def test_skin_zones_find_the_face_and_hands_of_the_t_pose(kimono_take):
         share = np.mean(inside[anchor == code])
         purity = np.mean(truth[inside])
         assert share > (0.75 if code == 0 else 0.9) and purity > 0.45, (code, share, purity)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_components26_number_as_ndimage_label(seed):
+    rng = np.random.default_rng(seed)
+    dense = rng.random((23, 17, 29)) < 0.12  # many small 26-connected pieces
+    idx = np.argwhere(dense)
+    comp, n = ndimage.label(dense, structure=np.ones((3, 3, 3), dtype=bool))
+    shuffled = rng.permutation(len(idx))  # any voxel order
+    got, m = sk.components26(idx[shuffled] + 40)
+    assert m == n > 20
+    assert np.array_equal(got, comp[tuple(idx[shuffled].T)])

@@ -256,3 +256,72 @@ def test_loose_clothes_reseed_limbs_from_feet_and_hull_only(phantom_take, tracke
     *_, loose = rs.reseed_limbs(m, cp, cw, a, root, info, None, static.fit, loose_ratio=0.5)
     *_, tight = rs.reseed_limbs(m, cp, cw, a, root, info, None, static.fit)
     assert not loose.any() and tight[[4, 5]].all()
+
+
+def test_fit_kernels_match_the_per_section_formulas(phantom_take, tracked3):
+    from dancestream.model import kinematics as kin
+    from dancestream.model import shape as shp
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import fit_kernels as fk
+    from dancestream.stages import fitting as ft
+    from dancestream.stages import labelling as lb
+    from dancestream.stages.track import coarse_with_inverse
+
+    g, _, frames, _ = phantom_take
+    _, static, model, last = tracked3
+    m = BodyModel.from_store(model)
+    idx = lb.occupied_voxels(frames[3]["hull/occupancy"])
+    cpts, cw, _ = coarse_with_inverse(idx, g.centres(idx), static.coarse)
+    W, o = m.frames(last["pose/joint_angle"], last["pose/joint_position"][0])
+    parts, Ws, os_, secs, flags = ft.cores(m, W, o)
+    d = fk.core_distances(cpts, Ws, os_, secs)
+    ref = np.stack([shp.section_distance(cpts, Ws[s], os_[s], secs[s]) for s in range(len(secs))], axis=1)
+    assert d.shape == ref.shape and np.array_equal(d, ref)
+    # the normal equations against the per-point, per-row formulas of fitting._section_residuals
+    sidx, cut = np.argmin(d, axis=1), 2.0
+    dist = d[np.arange(len(cpts)), sidx]
+    keep = dist < cut
+    H, gv = np.zeros((36, 36)), np.zeros(36)
+    fk.add_section_terms(H, gv, cpts, cw, dist, sidx, keep, cut, parts, Ws, os_, secs, flags, o, 1.0)
+    H2, g2 = np.zeros((36, 36)), np.zeros(36)
+    for k in range(len(secs)):
+        sel = np.flatnonzero(keep & (sidx == k))
+        if len(sel) == 0:
+            continue
+        i = parts[k]
+        e, G = ft._section_residuals((cpts[sel] - os_[k]) @ Ws[k], secs[k], *flags[k])
+        w = cw[sel] * (1.0 - (dist[sel] / cut) ** 2) ** 2
+        for r in range(3):
+            u = Ws[k] @ G[:, r].T  # (3, n): the residual's gradient wrt the point
+            J = np.zeros((len(sel), 36))
+            J[:, 0:3] = -u.T
+            for a in kin.CHAIN[i]:
+                J[:, 3 + 3 * a : 6 + 3 * a] = np.cross(u.T, cpts[sel] - o[a])
+            H2 += (J * w[:, None]).T @ J
+            g2 += (J * w[:, None]).T @ e[:, r]
+    assert np.abs(H).max() > 0 and np.allclose(H, H2, rtol=1e-9, atol=1e-9 * np.abs(H).max())
+    assert np.allclose(gv, g2, rtol=1e-9, atol=1e-9 * np.abs(gv).max())
+
+
+def test_unreachable_voxels_take_the_nearest_label():
+    from scipy.spatial import cKDTree
+
+    from dancestream.stages import labelling as lb
+
+    rng = np.random.default_rng(3)
+    idx = np.argwhere(rng.random((30, 30, 30)) < 0.3) + 5
+    box = lb.Box(idx)
+    lab = rng.integers(1, 12, len(idx)).astype(np.uint8)
+    left = rng.random(len(idx)) < 0.01
+    lab[left] = 0
+    got = lb._nearest_label_local(box, lab, left, margin=8)
+    assert got is not None and got.dtype == np.uint8
+    d, j = cKDTree(idx[~left]).query(idx[left], k=30)
+    decided = got > 0
+    assert decided.mean() > 0.3 and (~decided).any()  # random labels: many ties between parts
+    for q in range(len(got)):
+        near = lab[~left][j[q][d[q] == d[q, 0]]]
+        assert d[q, 29] > d[q, 0]  # all equally near voxels were seen
+        assert (got[q] == near[0] and np.all(near == near[0])) if decided[q] else len(set(near)) > 1
+    full = lb.keep_largest(box, np.where(left, 0, lab).astype(np.uint8))
+    assert np.all(full > 0)
