@@ -276,7 +276,7 @@ def key_labels_blocked(
     """:func:`key_labels` where each voxel only weighs the ``n_cand`` parts with the smallest key
     at its block's centroid (``block_pts`` ``(M, 3)``, ``inv`` ``(N,)`` block of each voxel)."""
     kb = np.stack([shp.section_key(block_pts, W[i], o[i], section[i]) for i in range(len(W))], axis=1)
-    cand = np.argsort(kb, axis=1, kind="stable")[:, :n_cand][inv]
+    cand = np.take(np.argsort(kb, axis=1, kind="stable")[:, :n_cand], inv, axis=0)
     n = cand.shape[1]
     # the voxel-candidate pairs grouped by part (radix sort of the small part codes)
     flat = cand.ravel().astype(np.int16)

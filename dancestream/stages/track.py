@@ -141,7 +141,7 @@ def fit_scores(model: BodyModel, W: np.ndarray, o: np.ndarray, pts: np.ndarray, 
     order = np.argsort(labels, kind="stable")
     starts = np.searchsorted(labels[order], np.arange(1, P + 2))
     for i in range(P):
-        sel = pts[order[starts[i] : starts[i + 1]]]
+        sel = np.take(pts, order[starts[i] : starts[i + 1]], axis=0)
         if len(sel):
             out[i] = shp.inside_ellipsoid(sel, g_w[i], R_w[i], model.shape_variance[i]).mean()
     return out
