@@ -20,7 +20,12 @@ def occupied_voxels(occ: np.ndarray) -> np.ndarray:
     """Grid indices ``(N, 3)`` of the True voxels of a dense ``(X, Y, Z)`` array (C order)."""
     occ = np.asarray(occ)
     flat = np.flatnonzero(occ)  # one pass over the grid (cheaper than a bounding box first)
-    return np.stack(np.unravel_index(flat, occ.shape), axis=1).astype(np.int64)
+    if occ.ndim != 3:
+        return np.stack(np.unravel_index(flat, occ.shape), axis=1).astype(np.int64)
+    _, ny, nz = occ.shape
+    row, z = np.divmod(flat, nz)  # np.unravel_index's result, twice as fast
+    x, y = np.divmod(row, ny)
+    return np.stack([x, y, z], axis=1).astype(np.int64, copy=False)
 
 
 class Box:
@@ -45,17 +50,19 @@ def grow_into(box: Box, labels: np.ndarray, mask: np.ndarray | None = None, max_
     """Give undecided voxels (label 0, restricted to ``mask``) the label reached first through
     6-connected occupied voxels (majority of decided neighbours at each layer)."""
     lab = labels.copy()
-    dense = box.dense(lab)
+    dense = box.dense(lab).reshape(-1)  # flat: neighbours are constant offsets
+    sy, sz = box.shape[1] * box.shape[2], box.shape[2]
+    steps = [int(d[0] * sy + d[1] * sz + d[2]) for d in _NB6]
     todo = np.flatnonzero(lab == 0) if mask is None else np.flatnonzero((lab == 0) & mask)
+    loc = np.take(box.local, todo, axis=0)
+    flat = loc[:, 0] * sy + loc[:, 1] * sz + loc[:, 2]
     for _ in range(max_iter):
         if len(todo) == 0:
             break
-        loc = box.local[todo]
         counts = np.zeros((len(todo), N_PARTS + 1), dtype=np.int32)
         rows = np.arange(len(todo))
-        for d in _NB6:
-            n = loc + d
-            nl = dense[n[:, 0], n[:, 1], n[:, 2]]
+        for st in steps:
+            nl = np.take(dense, flat + st)
             counts[rows, nl] += 1
         counts[:, 0] = 0
         best = np.argmax(counts, axis=1)
@@ -64,8 +71,9 @@ def grow_into(box: Box, labels: np.ndarray, mask: np.ndarray | None = None, max_
             break
         sel = todo[got]
         lab[sel] = best[got]
-        dense[box.local[sel, 0], box.local[sel, 1], box.local[sel, 2]] = best[got]
+        dense[flat[got]] = best[got]
         todo = todo[~got]
+        flat = flat[~got]
     return lab
 
 
@@ -74,19 +82,24 @@ def keep_largest(box: Box, labels: np.ndarray, fixed: np.ndarray | None = None) 
     nearest connected label (:func:`grow_into`); voxels unreachable keep the nearest label."""
     lab = labels.copy()
     local = box.local
+    # each part's voxels in increasing order (one stable sort instead of a pass per part)
+    order = np.argsort(lab, kind="stable")
+    starts = np.searchsorted(lab[order], np.arange(1, N_PARTS + 2))
     for p in range(1, N_PARTS + 1):
-        sel = np.flatnonzero(lab == p)
+        sel = order[starts[p - 1] : starts[p]]
         if len(sel) == 0:
             continue
-        l = local[sel]
+        l = np.take(local, sel, axis=0)
         lo = l.min(axis=0)
-        sub = np.zeros(tuple(l.max(axis=0) - lo + 1), dtype=bool)
+        shape = tuple(int(v) for v in l.max(axis=0) - lo + 1)
         ll = l - lo
-        sub[ll[:, 0], ll[:, 1], ll[:, 2]] = True
-        comp, n = ndimage.label(sub)
+        flat = (ll[:, 0] * shape[1] + ll[:, 1]) * shape[2] + ll[:, 2]
+        sub = np.zeros(shape[0] * shape[1] * shape[2], dtype=bool)
+        sub[flat] = True
+        comp, n = ndimage.label(sub.reshape(shape))
         if n <= 1:
             continue
-        c = comp[ll[:, 0], ll[:, 1], ll[:, 2]]
+        c = np.take(comp.reshape(-1), flat)
         sizes = np.bincount(c, minlength=n + 1)
         sizes[0] = 0
         drop = c != int(np.argmax(sizes))
@@ -96,12 +109,69 @@ def keep_largest(box: Box, labels: np.ndarray, fixed: np.ndarray | None = None) 
     lab = grow_into(box, lab)
     left = lab == 0
     if left.any() and (~left).any():
-        lab[left] = lab[_nearest_labelled(box, left, margin=8)]
+        got = _nearest_label_local(box, lab, left, margin=8)
+        if got is None:
+            lab[left] = lab[_nearest_labelled(box, left, margin=8)]
+        else:
+            tied = got == 0  # equally near voxels of different parts: the KD-tree decides
+            if tied.any():
+                got[tied] = lab[_nearest_labelled(box, left, margin=8, only=tied)]
+            lab[left] = got
     return lab
 
 
-def _nearest_labelled(box: Box, left: np.ndarray, margin: int) -> np.ndarray:
-    """Index of the nearest voxel not in ``left`` for every voxel in ``left`` (exact).
+def _ball_offsets(margin: int) -> tuple[np.ndarray, np.ndarray]:
+    """Integer offsets ``(B, 3)`` within Euclidean distance ``margin``, by squared distance
+    ``(B,)`` (ascending)."""
+    r = np.arange(-margin, margin + 1)
+    off = np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
+    d2 = (off * off).sum(axis=1)
+    order = np.argsort(d2, kind="stable")
+    off, d2 = off[order], d2[order]
+    keep = d2 <= margin * margin
+    return off[keep], d2[keep]
+
+
+_BALLS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _nearest_label_local(box: Box, lab: np.ndarray, left: np.ndarray, margin: int, max_queries: int = 512) -> np.ndarray | None:
+    """Label of the nearest labelled voxel for every voxel in ``left``, 0 where its nearest
+    labelled voxels (at the same distance) carry different labels (:func:`_nearest_labelled`'s
+    KD-tree then picks one); None when a query has no labelled voxel within ``margin`` or there
+    are more than ``max_queries``. A scan of the ball of offsets around each of the few
+    queries, cheaper than a KD-tree of the labelled voxels near them."""
+    nq = int(left.sum())
+    if nq > max_queries:
+        return None
+    if margin not in _BALLS:
+        _BALLS[margin] = _ball_offsets(margin)
+    off, d2 = _BALLS[margin]
+    q = box.local[left]
+    lo = q.min(axis=0) - margin
+    hi = q.max(axis=0) + margin
+    # the labels of the box around the queries, zero outside the grid box
+    sub = np.zeros(tuple(hi - lo + 1), dtype=np.uint8)
+    src_lo = np.maximum(lo, 0)
+    src_hi = np.minimum(hi + 1, np.array(box.shape))
+    full = box.dense(np.where(left, 0, lab).astype(np.uint8))
+    sub[tuple(slice(a - l, b - l) for a, b, l in zip(src_lo, src_hi, lo))] = full[tuple(slice(a, b) for a, b in zip(src_lo, src_hi))]
+    p = (q - lo)[:, None, :] + off[None, :, :]
+    vals = sub[p[..., 0], p[..., 1], p[..., 2]]  # (Q, B), offsets by distance
+    has = vals > 0
+    if not has.any(axis=1).all():
+        return None
+    first = np.argmax(has, axis=1)
+    best = d2[first]
+    tied = has & (d2[None, :] == best[:, None])
+    lab0 = vals[np.arange(nq), first]
+    lab0[np.any(tied & (vals != lab0[:, None]), axis=1)] = 0
+    return lab0
+
+
+def _nearest_labelled(box: Box, left: np.ndarray, margin: int, only: np.ndarray | None = None) -> np.ndarray:
+    """Index of the nearest voxel not in ``left`` for every voxel in ``left`` (exact), or for
+    the voxels of ``left`` selected by ``only`` (a mask over them; the same answers).
 
     Labelled voxels within ``margin`` of the bounding box of ``left`` answer the queries they
     answer within ``margin``; the rest query the labelled set's boundary (the nearest voxel of a
@@ -109,6 +179,8 @@ def _nearest_labelled(box: Box, left: np.ndarray, margin: int) -> np.ndarray:
     local = box.local
     q = local[left]
     lo, hi = q.min(axis=0) - margin, q.max(axis=0) + margin
+    if only is not None:
+        q = q[only]
     near = np.flatnonzero(~left & np.all((local >= lo) & (local <= hi), axis=1))
     out = np.full(len(q), -1, dtype=np.int64)
     if len(near):
@@ -204,7 +276,7 @@ def key_labels_blocked(
     """:func:`key_labels` where each voxel only weighs the ``n_cand`` parts with the smallest key
     at its block's centroid (``block_pts`` ``(M, 3)``, ``inv`` ``(N,)`` block of each voxel)."""
     kb = np.stack([shp.section_key(block_pts, W[i], o[i], section[i]) for i in range(len(W))], axis=1)
-    cand = np.argsort(kb, axis=1, kind="stable")[:, :n_cand][inv]
+    cand = np.take(np.argsort(kb, axis=1, kind="stable")[:, :n_cand], inv, axis=0)
     n = cand.shape[1]
     # the voxel-candidate pairs grouped by part (radix sort of the small part codes)
     flat = cand.ravel().astype(np.int16)
@@ -214,7 +286,7 @@ def key_labels_blocked(
     for i in range(len(W)):
         pair = order[starts[i] : starts[i + 1]]
         if len(pair):
-            key[pair] = shp.section_key(pts[pair // n], W[i], o[i], section[i])
+            key[pair] = shp.section_key(np.take(pts, pair // n, axis=0), W[i], o[i], section[i])  # take: 3x faster than pts[...]
     key = key.reshape(cand.shape)
     # the smallest key wins; ties go to the lower part
     lab = cand[:, 0].copy()
