@@ -143,13 +143,6 @@ def _section_residuals(q: np.ndarray, sec: np.ndarray, start: bool = True, end: 
     return e, G
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product of a (3,) vector with (3,) or (N, 3) vectors (without np.cross's overhead)."""
-    b = np.asarray(b)
-    x, y, z = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a[1] * z - a[2] * y, a[2] * x - a[0] * z, a[0] * y - a[1] * x], axis=-1)
-
-
 def _skew(v: np.ndarray) -> np.ndarray:
     """Cross-product matrix ``[v]_x`` of one vector (3,) (``kinematics.skew`` without its
     batch overhead: the fit builds a few hundred per frame)."""
