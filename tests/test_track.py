@@ -123,6 +123,20 @@ def tracked3(phantom_take):
     return st, static, model, outs[-1]
 
 
+@pytest.fixture(scope="module")
+def coarse3(phantom_take, tracked3):
+    """The tracked model and the phantom's frame-3 hull as the fit's block-averaged points: m, cpts, cw."""
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import labelling as lb
+    from dancestream.stages.track import coarse_with_inverse
+
+    g, _, frames, _ = phantom_take
+    _, static, model, _ = tracked3
+    idx = lb.occupied_voxels(frames[3]["hull/occupancy"])
+    cpts, cw, _ = coarse_with_inverse(idx, g.centres(idx), static.coarse)
+    return BodyModel.from_store(model), cpts, cw
+
+
 def test_lost_limb_is_reseeded(phantom_take, tracked3):
     from dancestream.model import kinematics as kin
 
@@ -191,19 +205,14 @@ def test_capped_limb_score_does_not_reward_a_swallowing_part(tracked3):
     assert limb_score(m, lost, a, c, capped=False) == pytest.approx(0.2 * m.core_weight[a] + 1.6 * m.core_weight[c])
 
 
-def test_sweep_reseeds_a_lost_arm_without_its_own_candidates(phantom_take, tracked3):
+def test_sweep_reseeds_a_lost_arm_without_its_own_candidates(phantom_take, tracked3, coarse3):
     from dancestream.model import kinematics as kin
-    from dancestream.model.body import BodyModel
     from dancestream.stages import fitting as ft
-    from dancestream.stages import labelling as lb
     from dancestream.stages import reseed as rs
-    from dancestream.stages.track import coarse_with_inverse
 
     g, mot, frames, _ = phantom_take
     _, static, model, last = tracked3
-    m = BodyModel.from_store(model)
-    idx = lb.occupied_voxels(frames[3]["hull/occupancy"])
-    cpts, cw, _ = coarse_with_inverse(idx, g.centres(idx), static.coarse)
+    m, cpts, cw = coarse3
     ang, root = last["pose/joint_angle"].copy(), last["pose/joint_position"][0]
     ang[4] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(ang[4]) @ kin.rotvec_to_matrix(np.array([0.0, 2.5, 0.0])))
     W, o = m.frames(ang, root)
@@ -258,18 +267,14 @@ def test_loose_clothes_reseed_limbs_from_feet_and_hull_only(phantom_take, tracke
     assert not loose.any() and tight[[4, 5]].all()
 
 
-def test_hand_check_rejects_a_false_hand(phantom_take, tracked3):
-    from dancestream.model.body import BodyModel
+def test_hand_check_rejects_a_false_hand(phantom_take, tracked3, coarse3):
     from dancestream.stages import fitting as ft
     from dancestream.stages import hand_check as hc
-    from dancestream.stages import labelling as lb
-    from dancestream.stages.track import anchor_positions, coarse_with_inverse, fit_checking_hands
+    from dancestream.stages.track import anchor_positions, fit_checking_hands
 
     g, mot, frames, _ = phantom_take
     st, static, model, last = tracked3
-    m = BodyModel.from_store(model)
-    idx = lb.occupied_voxels(frames[3]["hull/occupancy"])
-    cpts, cw, _ = coarse_with_inverse(idx, g.centres(idx), static.coarse)
+    m, cpts, cw = coarse3
     ang0, root0 = last["pose/joint_angle"], last["pose/joint_position"][0]
     W0, o0 = m.frames(ang0, root0)
     anchors = anchor_positions(m, W0, o0)  # where the hands are (the phantom moves little per frame)
@@ -367,20 +372,15 @@ def test_torso_yaw_measures_a_turned_slice_and_pulls_the_fit(tracked3):
     assert np.allclose(0.5 * (o3[2] + o3[4]), 0.5 * (o[2] + o[4]))
 
 
-def test_fit_kernels_match_the_per_section_formulas(phantom_take, tracked3):
+def test_fit_kernels_match_the_per_section_formulas(phantom_take, tracked3, coarse3):
     from dancestream.model import kinematics as kin
     from dancestream.model import shape as shp
-    from dancestream.model.body import BodyModel
     from dancestream.stages import fit_kernels as fk
     from dancestream.stages import fitting as ft
-    from dancestream.stages import labelling as lb
-    from dancestream.stages.track import coarse_with_inverse
 
     g, _, frames, _ = phantom_take
     _, static, model, last = tracked3
-    m = BodyModel.from_store(model)
-    idx = lb.occupied_voxels(frames[3]["hull/occupancy"])
-    cpts, cw, _ = coarse_with_inverse(idx, g.centres(idx), static.coarse)
+    m, cpts, cw = coarse3
     W, o = m.frames(last["pose/joint_angle"], last["pose/joint_position"][0])
     parts, Ws, os_, secs, flags = ft.cores(m, W, o)
     d = fk.core_distances(cpts, Ws, os_, secs)
