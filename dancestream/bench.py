@@ -154,23 +154,32 @@ def _pool_ready(_: int) -> bool:
 
 
 def worker_scaling(args: dict) -> dict:
-    """Throughput of the per-frame stages with 1 and 2 worker processes (set-up excluded)."""
+    """Throughput of the per-frame stages with 1 and 2 worker processes (set-up excluded).
+
+    Both pools stay up and are timed in turn over ``rounds`` rounds (1, 2, 1, 2, ...), so that a
+    change of the machine's load hits both alike; the rates and the speed-up are medians (the
+    speed-up of each round's pair)."""
     import multiprocessing as mp
 
-    out = {}
-    n = int(args["frames"])
-    for procs in (1, 2):
-        ctx = mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
-        with ctx.Pool(procs, initializer=_pool_init, initargs=(args["take"], args["inputs"], args.get("grid"))) as pool:
+    n, rounds = int(args["frames"]), int(args.get("rounds", 5))
+    ctx = mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
+    init = (args["take"], args["inputs"], args.get("grid"))
+    rates: dict[int, list[float]] = {1: [], 2: []}
+    with ctx.Pool(1, initializer=_pool_init, initargs=init) as one, ctx.Pool(2, initializer=_pool_init, initargs=init) as two:
+        pools = {1: one, 2: two}
+        for procs, pool in pools.items():
             pool.map(_pool_ready, range(procs * 4), chunksize=1)  # wait for every set-up
             pool.map(_pool_frame, range(procs), chunksize=1)  # warm-up
-            t0 = time.perf_counter()
-            pool.map(_pool_frame, range(n), chunksize=1)
-            dt = time.perf_counter() - t0
-        out[f"{procs}_proc_frames_per_s"] = n / dt
-    out["speedup_2_vs_1"] = out["2_proc_frames_per_s"] / out["1_proc_frames_per_s"]
-    out["frames"] = n
-    out["method"] = "2 worker processes vs 1 (multiprocessing), each pinned to one thread"
+        for _ in range(rounds):
+            for procs, pool in pools.items():  # (the idle pool's processes sleep in their queue)
+                t0 = time.perf_counter()
+                pool.map(_pool_frame, range(n), chunksize=1)
+                rates[procs].append(n / (time.perf_counter() - t0))
+    out: dict[str, Any] = {f"{p}_proc_frames_per_s": float(np.median(r)) for p, r in rates.items()}
+    out["round_speedups"] = [b / a for a, b in zip(rates[1], rates[2])]
+    out["speedup_2_vs_1"] = float(np.median(out["round_speedups"]))  # (each round's pair: the same load)
+    out["frames"], out["rounds"] = n, rounds
+    out["method"] = f"2 worker processes vs 1 (multiprocessing), each pinned to one thread; median of {rounds} interleaved rounds"
     return out
 
 
@@ -216,8 +225,9 @@ def _stage_section(stage: str) -> Callable[[BenchContext], dict]:
 
 def _scaling_section(bc: BenchContext) -> dict:
     res = _spawn("scaling", bc.args(frames=max(4 * bc.frames, 8)))
+    spread = ", ".join(f"{x:.2f}" for x in res["round_speedups"])
     bc.echo(f"scaling     1 proc {res['1_proc_frames_per_s']:.1f} frames/s, 2 procs {res['2_proc_frames_per_s']:.1f}"
-            f" frames/s: x{res['speedup_2_vs_1']:.2f} ({res['method']})")
+            f" frames/s: x{res['speedup_2_vs_1']:.2f} (rounds {spread}; {res['method']})")
     return res
 
 

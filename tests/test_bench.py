@@ -23,6 +23,8 @@ def test_run_bench_smoke(tiny_take, tmp_path):
         assert r["peak_mb"] >= r["baseline_mb"] > 10
     sc = res["scaling"]
     assert sc["1_proc_frames_per_s"] > 0 and sc["2_proc_frames_per_s"] > 0 and sc["speedup_2_vs_1"] > 0
+    assert len(sc["round_speedups"]) == sc["rounds"] >= 3  # interleaved rounds, their median reported
+    assert min(sc["round_speedups"]) <= sc["speedup_2_vs_1"] <= max(sc["round_speedups"])
     assert set(SECTIONS) <= set(res) and any("hull" in s for s in lines)
 
 
