@@ -201,6 +201,16 @@ def test_foreground_at_the_image_edges():
         assert m[H - 10:, W - 12:].all() and m[:8, :9].all() and m.sum() == 120 + 72, (H, W, m.sum())
 
 
+def test_odd_sizes_reach_the_last_row_and_column():
+    H, W = 61, 81
+    bg = np.zeros((H, W, 3), np.uint8)
+    bg[:] = (30, 120, 40)
+    img = bg.copy()
+    img[30:, 40:] = (200, 60, 60)  # a region touching the bottom and right edges
+    m = chroma_mask(img, Background.from_rgb(bg))
+    assert m[31:, 41:].all() and not m[:29].any() and not m[:, :39].any()
+
+
 def test_stage_protocol_and_params():
     rng = np.random.default_rng(1)
     bg = np.clip(rng.normal((40, 150, 60), 3, (2, 60, 80, 3)), 0, 255).astype(np.uint8)

@@ -440,6 +440,12 @@ def _masks(images: np.ndarray, backgrounds: list[Background], p: dict, cache: di
     o8 = out.view(np.uint8)  # (0/1 into the bool array's bytes: a plain copy)
     for c, (r0, r1, c0, c1), t0 in zip(st.cams, st.boxes, st.top):
         o8[c, 2 * r0: 2 * r1, 2 * c0: 2 * c1] = full[2 * t0: 2 * (t0 + r1 - r0), 2 * st.gap: 2 * (st.gap + c1 - c0)]
+    # odd sizes: the half-resolution test covers rows and columns 0 .. 2 * (n // 2) - 1; the last
+    # one takes its neighbour's answer (a body at the image's edge is not carved away there)
+    if H % 2:
+        out[:, H - 1] = out[:, H - 2]
+    if W % 2:
+        out[:, :, W - 1] = out[:, :, W - 2]
     return out
 
 
