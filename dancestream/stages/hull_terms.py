@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 from dancestream.model import kinematics as kin
 from dancestream.model import shape as shp
 from dancestream.model.body import BodyModel
+from dancestream.stages.labelling import voxel_components
 
 P = 11
 
@@ -65,8 +66,6 @@ def shin_lines(pts: np.ndarray, idx: np.ndarray, model: BodyModel, W: np.ndarray
 
     Returns ``(11, 3)`` points (NaN rows for parts without one, and when the legs are not
     seen as two blobs near the predicted shins)."""
-    from scipy import ndimage
-
     out = np.full((P, 3), np.nan)
     shins = np.flatnonzero(np.isfinite(model.slab_top))
     if len(shins) != 2:
@@ -80,16 +79,9 @@ def shin_lines(pts: np.ndarray, idx: np.ndarray, model: BodyModel, W: np.ndarray
         sel = np.flatnonzero(pts[:, 2] < z0 + h)
         if len(sel) < min_points:
             return None
-        loc = np.take(idx, sel, axis=0)
-        loc -= loc.min(axis=0)
-        shape = tuple(int(v) for v in loc.max(axis=0) + 1)
-        flat = (loc[:, 0] * shape[1] + loc[:, 1]) * shape[2] + loc[:, 2]  # flat box indices: cheaper than 3-d ones
-        dense = np.zeros(shape[0] * shape[1] * shape[2], dtype=bool)
-        dense[flat] = True
-        comp, n = ndimage.label(dense.reshape(shape))
+        c, n = voxel_components(np.take(idx, sel, axis=0))
         if n < 2:
             return None
-        c = np.take(comp.reshape(-1), flat)
         sizes = np.bincount(c, minlength=n + 1)
         sizes[0] = 0
         big = np.argsort(sizes)[::-1][:2]

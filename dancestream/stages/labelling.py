@@ -77,6 +77,20 @@ def grow_into(box: Box, labels: np.ndarray, mask: np.ndarray | None = None, max_
     return lab
 
 
+def voxel_components(loc: np.ndarray) -> tuple[np.ndarray | None, int]:
+    """6-connected components (``ndimage.label``) of distinct voxels ``loc`` ``(N, 3)``, on their
+    bounding box: each voxel's component (1..n) and ``n``; None instead of the components when
+    ``n`` <= 1 (callers need them only for several pieces)."""
+    lo = loc.min(axis=0)
+    shape = tuple(int(v) for v in loc.max(axis=0) - lo + 1)
+    ll = loc - lo
+    flat = (ll[:, 0] * shape[1] + ll[:, 1]) * shape[2] + ll[:, 2]  # flat box indices: cheaper than 3-d ones
+    sub = np.zeros(shape[0] * shape[1] * shape[2], dtype=bool)
+    sub[flat] = True
+    comp, n = ndimage.label(sub.reshape(shape))
+    return (np.take(comp.reshape(-1), flat) if n > 1 else None), int(n)
+
+
 def keep_largest(box: Box, labels: np.ndarray, fixed: np.ndarray | None = None) -> np.ndarray:
     """Constraint (1): each part keeps its largest 6-connected piece; the other voxels take the
     nearest connected label (:func:`grow_into`); voxels unreachable keep the nearest label."""
@@ -89,17 +103,9 @@ def keep_largest(box: Box, labels: np.ndarray, fixed: np.ndarray | None = None) 
         sel = order[starts[p - 1] : starts[p]]
         if len(sel) == 0:
             continue
-        l = np.take(local, sel, axis=0)
-        lo = l.min(axis=0)
-        shape = tuple(int(v) for v in l.max(axis=0) - lo + 1)
-        ll = l - lo
-        flat = (ll[:, 0] * shape[1] + ll[:, 1]) * shape[2] + ll[:, 2]
-        sub = np.zeros(shape[0] * shape[1] * shape[2], dtype=bool)
-        sub[flat] = True
-        comp, n = ndimage.label(sub.reshape(shape))
+        c, n = voxel_components(np.take(local, sel, axis=0))
         if n <= 1:
             continue
-        c = np.take(comp.reshape(-1), flat)
         sizes = np.bincount(c, minlength=n + 1)
         sizes[0] = 0
         drop = c != int(np.argmax(sizes))
