@@ -59,8 +59,17 @@ def check_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: np.ndar
     return kept, rejected
 
 
-def hand_allowed(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.ndarray, neck: float = 0.14,
-                 elbow: float = 0.6, reach: float = 0.08) -> np.ndarray:
+#: The tracker's gate of :func:`hand_allowed`: (neck, elbow, reach).
+GATE = (0.16, 0.6, 0.08)
+
+
+def hands_seen(anchors: np.ndarray) -> bool:
+    """Whether any hand row of ``anchors`` ``(A, 3)`` is a seen (finite) position."""
+    return bool(np.isfinite(anchors[list(HAND_ROWS)]).all(axis=1).any())
+
+
+def hand_allowed(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.ndarray, neck: float = GATE[0],
+                 elbow: float = GATE[1], reach: float = GATE[2]) -> np.ndarray:
     """Which skin regions (centroids ``(R, 3)``) may be each anchor's ``(A, R)`` for the
     predicted frames ``(W, o)``: a hand's region lies at its arm's end, i.e. not within ``neck``
     (m) of the neck joint (the skin of the neck and chin), not within ``elbow`` forearm lengths

@@ -66,7 +66,7 @@ def single_thread():
 
 #: Hand anchors (recover=True): gate (neck, elbow, reach) of hand_check.hand_allowed, check
 #: against a fit without the hands (m), hands near the predicted ones kept unchecked (m).
-HAND_GATE = (0.16, 0.6, 0.08)
+HAND_GATE = hc.GATE
 HAND_CHECK = 0.05
 HAND_TRUST = 0.02
 
@@ -512,7 +512,7 @@ class EllipsoidTracker(FoldStage):
         hull = ht.HullLookup.build(idx, grid, cpts)
         lines = ht.shin_lines(pts, idx, m, W0, o0) if static.feet else None
         kw = dict(feet=feet, hull=hull, lines=lines)
-        if static.hand_check > 0 and np.isfinite(anchors[list(hc.HAND_ROWS)]).all(axis=1).any():
+        if static.hand_check > 0 and hc.hands_seen(anchors):
             ang, root, info, anchors = fit_checking_hands(m, cpts, cw, ang0, root0, anchors, static.fit, static.hand_check, static.hand_refit, static.hand_trust, **kw, yaw=yaw)
             skin_size[~np.isfinite(anchors).all(axis=1)] = 0.0
         else:
@@ -565,7 +565,7 @@ def fit_checking_hands(m: BodyModel, cpts: np.ndarray, cw: np.ndarray, ang0: np.
     ang, root, info = ft.fit_articulated(m, cpts, cw, ang0, root0, hc.without_hands(anchors), params, **kw)
     W, o = m.frames(ang, root)
     kept, _ = hc.check_hands(m, W, o, anchors, tol)
-    if np.isfinite(kept[list(hc.HAND_ROWS)]).all(axis=1).any():
+    if hc.hands_seen(kept):
         if refit > 0:
             ang, root, info = ft.fit_articulated(m, cpts, cw, ang, root, kept, replace(params, n_iter=refit), **kw)
         else:
