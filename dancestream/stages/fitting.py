@@ -150,6 +150,16 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+def _point_jacobian(x: np.ndarray, o: np.ndarray, i: int) -> np.ndarray:
+    """Jacobian ``(3, 3 + 3 * 11)`` of a point ``x`` (3,) fixed in part ``i``'s frame with respect to
+    the root's translation and the rotations ``delta`` of ``i``'s chain (joints ``o``)."""
+    Ja = np.zeros((3, 3 + 3 * P))
+    Ja[:, 0:3] = np.eye(3)
+    for a in kin.CHAIN[i]:
+        Ja[:, 3 + 3 * a : 6 + 3 * a] = -_skew(x - o[a])
+    return Ja
+
+
 def apply_update(angles: np.ndarray, root: np.ndarray, W: np.ndarray, t: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Apply world increments: root translation ``t`` and per-joint world rotations ``delta`` (11, 3)
     about each part's joint (``W`` are the world frames the increments refer to)."""
@@ -336,10 +346,7 @@ def fit_articulated(
                     d0 = float(np.linalg.norm(s - end))
                 else:
                     x = o[i] + W[i] @ s
-                Ja = np.zeros((3, 3 + 3 * P))
-                Ja[:, 0:3] = np.eye(3)
-                for a in kin.CHAIN[i]:
-                    Ja[:, 3 + 3 * a : 6 + 3 * a] = -_skew(x - o[a])
+                Ja = _point_jacobian(x, o, i)
                 if wrist:
                     dv = x - obs
                     dn = max(float(np.linalg.norm(dv)), 1e-6)
@@ -357,10 +364,7 @@ def fit_articulated(
                 if not (np.all(np.isfinite(feet[i])) and np.all(np.isfinite(s_))):
                     continue
                 x = o[i] + W[i] @ s_
-                Ja = np.zeros((3, 3 + 3 * P))
-                Ja[:, 0:3] = np.eye(3)
-                for a in kin.CHAIN[i]:
-                    Ja[:, 3 + 3 * a : 6 + 3 * a] = -_skew(x - o[a])
+                Ja = _point_jacobian(x, o, i)
                 H += wf * Ja.T @ Ja
                 g += wf * Ja.T @ (x - feet[i])
         if lines is not None and params.line_weight > 0:
@@ -377,10 +381,7 @@ def fit_articulated(
                 x = o[i] + W[i] @ np.array([t, cs * yr - sn * zr, sn * yr + cs * zr])
                 u = W[i] @ np.array([1.0, cs * ty - sn * tz, sn * ty + cs * tz])
                 u /= np.linalg.norm(u)
-                Ja = np.zeros((3, 3 + 3 * P))
-                Ja[:, 0:3] = np.eye(3)
-                for a in kin.CHAIN[i]:
-                    Ja[:, 3 + 3 * a : 6 + 3 * a] = -_skew(x - o[a])
+                Ja = _point_jacobian(x, o, i)
                 Pp = np.eye(3) - np.outer(u, u)
                 Jp = Pp @ Ja
                 H += wl * Jp.T @ Jp
