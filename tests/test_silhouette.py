@@ -242,19 +242,24 @@ def test_all_cameras_at_once_equal_one_by_one(plain_take):
     assert both.any() and np.array_equal(both, np.stack([chroma_mask(imgs[0, c], bgs[c]) for c in range(len(cams))]))
 
 
-def test_euler_number_counts_components_minus_holes():
-    from dancestream.stages.silhouette import clean_mask, euler_number8
+def _components_and_holes(m8: np.ndarray) -> tuple[int, int]:
+    """8-connected foreground components and 4-connected background regions not touching the edge."""
+    H, W = m8.shape
+    n8 = cv2.connectedComponents(m8, connectivity=8)[0] - 1
+    n4, _, st, _ = cv2.connectedComponentsWithStats(1 - m8, connectivity=4)
+    holes = sum(1 for k in range(1, n4) if st[k, 0] > 0 and st[k, 1] > 0 and st[k, 0] + st[k, 2] < W and st[k, 1] + st[k, 3] < H)
+    return n8, holes
+
+
+def test_clean_mask_fills_every_hole_and_changes_nothing_else():
+    from dancestream.stages.silhouette import clean_mask
 
     rng = np.random.default_rng(2)
     for _ in range(40):
         m = cv2.GaussianBlur(rng.random((30, 40)).astype(np.float32), (0, 0), rng.uniform(0.7, 2.5)) > 0.5
-        m8 = m.astype(np.uint8)
-        n8 = cv2.connectedComponents(m8, connectivity=8)[0] - 1
-        n4, _, st, _ = cv2.connectedComponentsWithStats(1 - m8, connectivity=4)
-        holes = sum(1 for k in range(1, n4) if st[k, 0] > 0 and st[k, 1] > 0 and st[k, 0] + st[k, 2] < 40 and st[k, 1] + st[k, 3] < 30)
-        assert euler_number8(m8) == n8 - holes
+        n8, _ = _components_and_holes(m.astype(np.uint8))
         filled = clean_mask(m, 0, 1000)  # every hole filled, nothing else changed
-        assert (filled >= m).all() and euler_number8(filled.astype(np.uint8)) == n8
+        assert (filled >= m).all() and _components_and_holes(filled.astype(np.uint8)) == (n8, 0)
 
 
 def test_clean_mask_matches_a_labelling_reference():

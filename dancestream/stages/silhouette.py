@@ -133,22 +133,6 @@ def chroma_distance(ycc: np.ndarray, background_ycc: np.ndarray) -> np.ndarray:
     return cv2.magnitude(np.ascontiguousarray(d[..., 0]), np.ascontiguousarray(d[..., 1]))
 
 
-_QUAD_CODE = np.array([[1, 2], [4, 8]], np.float32)
-# Gray's bit-quad weights + 2 (as uint8): +1 one pixel set, -1 three set, -2 the two diagonals
-_QUAD_WEIGHT = (np.array([0, 1, 1, 0, 1, 0, -2, -1, 1, -2, 0, -1, 0, -1, -1, 0] + [0] * 240) + 2).astype(np.uint8)
-
-
-def euler_number8(m8: np.ndarray) -> int:
-    """Euler number (components minus holes) of a 0/1 uint8 image with 8-connected foreground
-    and 4-connected background, outside the image being background (Gray's bit-quad counts:
-    ``(Q1 - Q3 - 2 QD) / 4`` over the 2x2 windows)."""
-    p = cv2.copyMakeBorder(m8, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
-    code = cv2.filter2D(p, cv2.CV_8U, _QUAD_CODE, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)
-    # the last row and column of ``code`` are windows hanging over the zero border: weight 0
-    total = cv2.sumElems(cv2.LUT(code, _QUAD_WEIGHT))[0] - 2 * code.size
-    return int(round(total)) // 4
-
-
 def clean_mask(mask: np.ndarray, min_area: int, hole_area: int) -> np.ndarray:
     """Remove foreground specks smaller than ``min_area`` and fill holes smaller than ``hole_area``.
 
