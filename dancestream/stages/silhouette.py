@@ -184,6 +184,9 @@ def _square(r: int) -> np.ndarray:
 _SQUARES = (np.arange(256, dtype=np.float32) ** 2).reshape(1, 256)
 _CHROMA_SUM = np.array([[0.0, 1.0, 1.0]], np.float32)
 _NEUTRAL = np.array([0, 128, 128], np.uint8)  # YCrCb of black: the stacked image's padding
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+_BLOCK = np.ones((2, 2), np.uint8)
+_V3 = np.dtype("V3")  # a pixel's 3 bytes as one item (numpy's take of (N, 3) rows is slower)
 
 
 def _chroma_d2(ycc: np.ndarray, background_ycc: np.ndarray) -> np.ndarray:
@@ -235,19 +238,15 @@ def _rois(d2: np.ndarray, half_shape: tuple[int, int], p: dict) -> list[tuple[in
     hit = np.zeros((C, h + 1, w), np.uint8)  # (a zero row after each camera's)
     hit[:, :h] = d2 > np.float32(p["min_threshold"]) ** 2
     n = cv2.boxFilter(hit.reshape(-1, w), cv2.CV_8U, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    hit = (hit.reshape(-1, w) & (n > 1)).reshape(C, h + 1, w)[:, :h].astype(bool)
+    hit = cv2.bitwise_and(hit.reshape(-1, w), (n > 1).view(np.uint8)).reshape(C, h + 1, w)[:, :h]
     rows, cols = hit.any(axis=2), hit.any(axis=1)
     m = _reach(p) + 2  # (+ the samples at every fourth pixel: thin parts between them)
     hh, hw = half_shape
-    out = []
-    for r, c in zip(rows, cols):
-        if not r.any():
-            out.append(None)
-            continue
-        y0, y1 = int(r.argmax()), len(r) - int(r[::-1].argmax())
-        x0, x1 = int(c.argmax()), len(c) - int(c[::-1].argmax())
-        out.append((max(2 * y0 - m, 0), min(2 * y1 + m, hh), max(2 * x0 - m, 0), min(2 * x1 + m, hw)))
-    return out
+    found = rows.any(axis=1).tolist()
+    y0, y1 = rows.argmax(axis=1).tolist(), (h - rows[:, ::-1].argmax(axis=1)).tolist()
+    x0, x1 = cols.argmax(axis=1).tolist(), (w - cols[:, ::-1].argmax(axis=1)).tolist()
+    return [(max(2 * y0[c] - m, 0), min(2 * y1[c] + m, hh), max(2 * x0[c] - m, 0), min(2 * x1[c] + m, hw))
+            if found[c] else None for c in range(C)]
 
 
 def _tables(backgrounds: list[Background], p: dict, cache: dict | None) -> dict:
@@ -255,7 +254,7 @@ def _tables(backgrounds: list[Background], p: dict, cache: dict | None) -> dict:
     ``cache``): YCrCb at half and quarter resolution ``half`` (C, h, w, 3), ``quarter``; at half
     resolution the integer luma bounds ``dark`` and ``bright`` (C, h, w) uint8 and the float rows
     ``packed_h`` (C*h*w, 8): cr, cb, ur, ub, lo * y, hi * y, y, 0; at full resolution ``ycc`` (C*H*W, 3)."""
-    key = ("tables", p["shadow_min"], p["shadow_max"], p["luma_margin"])
+    key = ("tables4", p["shadow_min"], p["shadow_max"], p["luma_margin"])
     if cache is not None and key in cache:
         return cache[key]
     for bg in backgrounds:
@@ -276,10 +275,18 @@ def _tables(backgrounds: list[Background], p: dict, cache: dict | None) -> dict:
          # integer luma bounds of a shadow: Y > lo * y iff Y > floor(lo * y), Y < hi * y iff Y < ceil(hi * y)
          "shadow_lo": np.stack([half(np.clip(np.floor(b[0]), 0, 255).astype(np.uint8)) for b in bounds]),
          "shadow_hi": np.stack([half(np.clip(np.ceil(b[1]), 0, 255).astype(np.uint8)) for b in bounds]),
-         "packed_h": np.concatenate(packed), "ycc": np.stack([bg.ycc for bg in backgrounds]).reshape(-1, 3)}
+         "packed_h": np.concatenate(packed), "ycc4": _ycc4(np.stack([bg.ycc for bg in backgrounds]))}
     if cache is not None:
         cache[key] = t
     return t
+
+
+def _ycc4(ycc: np.ndarray) -> np.ndarray:
+    """YCrCb images ``(..., 3)`` uint8 as one uint32 per pixel: bytes Y, Cr - 128 and Cb - 128 (int8), 0."""
+    out = np.zeros(ycc.shape[:-1] + (4,), np.uint8)
+    out[..., 0] = ycc[..., 0]
+    out[..., 1:3] = ycc[..., 1:] ^ np.uint8(128)  # (two's complement of v - 128)
+    return out.reshape(-1).view(np.uint32)
 
 
 @dataclass
@@ -402,18 +409,19 @@ def _masks(images: np.ndarray, backgrounds: list[Background], p: dict, cache: di
     gap = None
     if len(rr):
         g = (st.row_cam[rr] * hh + st.row_img[rr]) * hw + cc + st.col_off[rr]
-        px, bgp = ycc[rr, cc], np.take(tab["packed_h"], g, axis=0)
+        hidx = rr * st.shape[1] + cc
+        px, bgp = np.take(ycc.reshape(-1).view(_V3), hidx).view(np.uint8).reshape(-1, 3), np.take(tab["packed_h"], g, axis=0)
         sh = _shadow(px, bgp, p)
-        m[rr[sh], cc[sh]] = False
+        m.reshape(-1)[hidx[sh]] = False
         if p["refine"] and p["gap_chroma"] > 0:
             # not shadows but with the backdrop's luma and a weak chroma difference: maybe a narrow
             # gap (between the legs), which 4:2:0 gives the chroma of both sides; these and their
             # neighbours are re-decided with the outline
             k = ~sh & (px[:, 0] > (1.0 - p["gap_luma"]) * bgp[:, 6])
-            k &= d2[rr, cc] < np.float32(p["gap_chroma"] ** 2) * t2[st.row_cam[rr]]
+            k &= np.take(d2.reshape(-1), hidx) < np.float32(p["gap_chroma"] ** 2) * t2[st.row_cam[rr]]
             if k.any():
                 gap = np.zeros(st.shape, np.uint8)
-                gap[rr[k], cc[k]] = 1
+                gap.reshape(-1)[hidx[k]] = 1
     m8 = clean_mask(m.view(np.uint8), -(-p["min_area"] // 4), -(-p["hole_area"] // 4)).view(np.uint8)
     full = cv2.resize(m8, (2 * m8.shape[1], 2 * m8.shape[0]), interpolation=cv2.INTER_NEAREST)
     if p["refine"]:
@@ -433,29 +441,25 @@ def _masks(images: np.ndarray, backgrounds: list[Background], p: dict, cache: di
     return out
 
 
-def _between(m8: np.ndarray, inside: np.ndarray, extra: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Full-resolution rows and columns of the pixels near the outline of the half-resolution mask
-    ``m8``: the 2x2 blocks of the samples with a 4-neighbour that differs (or nonzero in ``extra``,
-    uint8), and the pixels inside 2x2 sample blocks that disagree; only those whose sample is
-    nonzero in ``inside`` (uint8)."""
-    dh = cv2.bitwise_xor(m8[:, :-1], m8[:, 1:])  # between (i, j) and (i, j+1)
-    dv = cv2.bitwise_xor(m8[:-1], m8[1:])  # between (i, j) and (i+1, j)
-    dd = np.zeros_like(m8)
-    dd[:-1, :-1] = dh[:-1] | dh[1:] | dv[:, :-1] | dv[:, 1:]  # inside the 2x2 block at (i, j)
-    ds = np.zeros_like(m8)
-    ds[:, :-1] |= dh
-    ds[:, 1:] |= dh
-    ds[:-1] |= dv
-    ds[1:] |= dv
+def _between(m8: np.ndarray, inside: np.ndarray, extra: np.ndarray | None = None
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The outline's samples of the half-resolution mask ``m8``: rows and columns of those with a
+    4-neighbour that differs (or nonzero in ``extra``, uint8), whose 2x2 blocks of full-resolution
+    pixels are re-decided, and of the other samples whose 2x2 block of samples (the sample, its
+    right, lower and lower-right neighbours) disagrees, whose pixel between them (lower right) is;
+    only samples nonzero in ``inside`` (uint8). Raster order, int64."""
+    ds = cv2.morphologyEx(m8, cv2.MORPH_GRADIENT, _CROSS)  # (the border: neutral)
     if extra is not None:
         ds |= extra
     ds &= inside
-    dd &= inside
     r, c = _nonzero_rc(ds)
-    R = ((2 * r)[:, None] + np.array([0, 0, 1, 1])).reshape(-1)
-    C = ((2 * c)[:, None] + np.array([0, 1, 0, 1])).reshape(-1)
-    r2, c2 = _nonzero_rc(cv2.subtract(dd, ds))  # (blocks not already taken)
-    return np.concatenate([R, 2 * r2 + 1]), np.concatenate([C, 2 * c2 + 1])
+    # a sample without a 4-neighbour that differs, in a block that disagrees: its lower-right
+    # neighbour differs (the last row and column: never, they are outside the regions)
+    dd = np.zeros_like(m8)
+    dd[:-1, :-1] = cv2.bitwise_xor(m8[:-1, :-1], m8[1:, 1:])
+    dd &= inside
+    r2, c2 = _nonzero_rc(cv2.subtract(dd, ds))
+    return r, c, r2, c2
 
 
 def _partner_luma(c0: np.ndarray, c1: np.ndarray, c2: np.ndarray, yp: np.ndarray, ybe: np.ndarray,
@@ -479,51 +483,70 @@ def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, b
     half-resolution mask ``m8`` (:func:`_between`) from their estimated coverage (module
     docstring): the foreground from the inner samples of ``m8`` in a ``window`` of samples and the
     full-resolution luma around the pixel, the backdrop's shadow / exposure factor from the samples
-    beyond the outline's neighbours."""
-    R, Cc = _between(m8, st.inside, extra)  # (not the gaps: a region may touch its image's edge)
-    if not len(R):
+    beyond the outline's neighbours.
+
+    The window sums are gathered once per sample (a block's four pixels share them); the pixels are
+    in the order: the blocks' upper-left, upper-right, lower-left, lower-right pixels, then the
+    single pixels (the result does not depend on the order)."""
+    r, c, r2, c2 = _between(m8, st.inside, extra)  # (not the gaps: a region may touch its image's edge)
+    nb = len(r)
+    if not nb + len(r2):
         return
+    rs, cs = np.concatenate([r, r2]), np.concatenate([c, c2])  # the samples
     w = p["window"]
-    hr = R // 2
-    hidx = hr * m8.shape[1] + Cc // 2
+    hw, Wf = m8.shape[1], full.shape[1]
+    H, W = images.shape[1:3]
     sbg = cv2.bitwise_and(1 - cv2.dilate(m8, _square(1)), st.inside)
     # the foreground samples weighted 1, those whose 8 neighbours are foreground too (unmixed) 10
     wt = cv2.scaleAdd(cv2.erode(m8, _square(1), borderType=cv2.BORDER_CONSTANT, borderValue=0), 9.0, m8)
-    wyc = cv2.multiply(ycc, cv2.merge([wt, wt, wt]), dtype=cv2.CV_16U)
-    # one box filter (exact integer window sums: w^2 * 2550 < 2^16 for w <= 5) at the samples hidx:
-    # the weighted foreground samples' Y, Cr, Cb sums and weight, the backdrop samples' sums of luma
-    # and of background luma
-    u16 = [a.astype(np.uint16) for a in (wt, Y8 * sbg, bgY * sbg)]
-    F = cv2.boxFilter(cv2.merge([wyc] + u16), cv2.CV_16U if w <= 5 else cv2.CV_32F, (w, w), normalize=False,
-                      borderType=cv2.BORDER_CONSTANT)
-    F = np.take(F.reshape(-1, 6), hidx, axis=0).astype(np.float32)
-    ok = F[:, 3] > 0.5
-    inv = 1.0 / np.maximum(F[:, 3], 1.0)
-    # the backdrop here: the background times the shadow / exposure factor of the sure backdrop nearby
-    s = np.clip((F[:, 4] + 0.5) / (F[:, 5] + 0.5), 0.3, 1.3)  # (1 without backdrop samples)
-    H, W = images.shape[1:3]
+    # window sums (exact integers: w^2 * 2550 < 2^16 for w <= 5) at the samples: the weighted
+    # foreground samples' Y, Cr, Cb sums, their weight, the backdrop samples' sums of luma and of
+    # background luma
+    depth = cv2.CV_16U if w <= 5 else cv2.CV_32F
+    box = lambda a: cv2.boxFilter(a, depth, (w, w), normalize=False, borderType=cv2.BORDER_CONSTANT)  # noqa: E731
+    hidx = rs * hw + cs
+    F = np.concatenate([np.take(box(cv2.multiply(ycc, cv2.merge([wt, wt, wt]), dtype=cv2.CV_16U)).reshape(-1, 3), hidx, axis=0),
+                        np.take(box(cv2.merge([wt, cv2.multiply(Y8, sbg), cv2.multiply(bgY, sbg)])).reshape(-1, 3), hidx,
+                                axis=0)], axis=1)
+    F = np.ascontiguousarray(F.astype(np.float32).T)
+    # per sample: the weight's presence, the foreground's mean and the backdrop's shadow / exposure factor
+    ok = F[3] > 0.5
+    inv = 1.0 / np.maximum(F[3], 1.0)
+    s = np.clip((F[4] + 0.5) / (F[5] + 0.5), 0.3, 1.3)  # (1 without backdrop samples)
+    crf, cbf, mean = F[1] * inv - 128.0, F[2] * inv - 128.0, F[0] * inv
+
+    def per_pixel(x: np.ndarray) -> np.ndarray:  # the samples' values at their pixels
+        xb = x[:nb]
+        return np.concatenate([xb, xb, xb, xb, x[nb:]])
+
+    # the pixels' flat indices in the images (g) and in the full-resolution stack (fidx)
     row0 = (st.row_cam * H + 2 * st.row_img) * W + 2 * st.col_off  # (a stack row's first pixel in the images)
-    g = np.take(row0, hr) + (R % 2) * W + Cc
-    px = to_ycc(np.take(images.reshape(-1, 3), g, axis=0)[None]).reshape(-1, 3).astype(np.float32)  # (one row)
-    bgp = np.take(tab["ycc"], g, axis=0).astype(np.float32)
-    crf, cbf = F[:, 1] * inv - 128.0, F[:, 2] * inv - 128.0
-    yp, crp, cbp = px[:, 0], px[:, 1] - 128.0, px[:, 2] - 128.0
-    ybe, bre, bbe = s * bgp[:, 0], s * (bgp[:, 1] - 128.0), s * (bgp[:, 2] - 128.0)
+    gs = np.take(row0, rs) + 2 * cs
+    fs = 2 * rs * Wf + 2 * cs
+    gb, fb = gs[:nb], fs[:nb]
+    g = np.concatenate([gb, gb + 1, gb + W, gb + (W + 1), gs[nb:] + (W + 1)])
+    fidx = np.concatenate([fb, fb + 1, fb + Wf, fb + (Wf + 1), fs[nb:] + (Wf + 1)])
+    px = cv2.split(to_ycc(np.take(images.reshape(-1).view(_V3), g)[None].view(np.uint8).reshape(1, -1, 3)))
+    bgp = cv2.split(np.take(tab["ycc4"], g).view(np.uint8).reshape(1, -1, 4))
+    yp, crp, cbp = (a.reshape(-1).astype(np.float32) for a in px)
+    crp -= 128.0
+    cbp -= 128.0
+    s, crf, cbf, mean, ok = (per_pixel(a) for a in (s, crf, cbf, mean, ok))
+    ybe, bre, bbe = (s * a.reshape(-1).view(t).astype(np.float32) for a, t in zip(bgp[:3], (np.uint8, np.int8, np.int8)))
     ecr, ecb = crf - bre, cbf - bbe
     n2 = np.maximum(ecr * ecr + ecb * ecb, 1e-3)
     a_c = ((crp - bre) * ecr + (cbp - bbe) * ecb) / n2
     # the luma partner: the window's mean, or the darkest or brightest of the pixels around (3x3, of
     # those re-decided here: the outline's two sides) (stripes, checks, hair: the window's mean is
-    # not the colour the outline mixes with)
-    fidx = R * full.shape[1] + Cc
-    y8 = px[:, 0].astype(np.uint8)
-    band = np.zeros(full.size, np.uint8)
-    band[fidx] = y8
-    hi = np.take(cv2.dilate(band.reshape(full.shape), _square(1)).reshape(-1), fidx).astype(np.float32)
-    band[...] = 255
-    band[fidx] = y8
-    lo = np.take(cv2.erode(band.reshape(full.shape), _square(1)).reshape(-1), fidx).astype(np.float32)
-    dy = _partner_luma(F[:, 0] * inv, lo, hi, yp, ybe, a_c) + (np.float32(1e-3) - ybe)
+    # not the colour the outline mixes with); both by one dilation: the luma in one byte, 255 - luma
+    # in the other, 0 elsewhere
+    y16 = px[0].reshape(-1).astype(np.uint16)
+    band = np.zeros(full.shape + (2,), np.uint8)
+    band.reshape(-1).view(np.uint16)[fidx] = y16 | ((255 - y16) << 8)  # (little-endian: the luma first)
+    hl = np.take(cv2.dilate(band, _square(1)).reshape(-1).view(np.uint16), fidx)
+    hi = (hl & 255).astype(np.float32)
+    lo = (255 - (hl >> 8)).astype(np.float32)
+    dy = _partner_luma(mean, lo, hi, yp, ybe, a_c) + (np.float32(1e-3) - ybe)
     a_y = (yp - ybe) / dy
     # each estimate weighted by its inverse variance: noise over contrast, plus the luma partner's
     # error and the chroma's blur (4:2:0: the chroma of an outline pixel is its neighbours' too)
