@@ -220,7 +220,7 @@ def auto_threshold(coarse: np.ndarray, p: dict) -> float:
 
 def _auto_thresholds(d2: np.ndarray, p: dict) -> np.ndarray:
     """:func:`auto_threshold` of each camera from squared quarter-resolution distances ``(C, h, w)``."""
-    q = d2.reshape(len(d2), -1)
+    q = d2.reshape(len(d2), -1).astype(np.int32)  # (exact integers: the same order, a faster partition)
     med = np.sqrt(np.partition(q, q.shape[1] // 2, axis=1)[:, q.shape[1] // 2].astype(np.float32))
     return np.clip(p["noise_factor"] * med, p["min_threshold"], p["max_threshold"])
 
@@ -252,8 +252,10 @@ def _rois(d2: np.ndarray, half_shape: tuple[int, int], p: dict) -> list[tuple[in
 def _tables(backgrounds: list[Background], p: dict, cache: dict | None) -> dict:
     """The backgrounds' per-pixel tables for parameters ``p``, stacked over cameras (cached in
     ``cache``): YCrCb at half and quarter resolution ``half`` (C, h, w, 3), ``quarter``; at half
-    resolution the integer luma bounds ``dark`` and ``bright`` (C, h, w) uint8 and the float rows
-    ``packed_h`` (C*h*w, 8): cr, cb, ur, ub, lo * y, hi * y, y, 0; at full resolution ``ycc`` (C*H*W, 3)."""
+    resolution the integer luma bounds ``dark``, ``bright``, ``shadow_lo``, ``shadow_hi`` (C, h, w)
+    uint8 and the float rows
+    ``packed_h`` (C*h*w, 8): cr, cb, ur, ub, lo * y, hi * y, y, 0; at full resolution ``ycc4``
+    (C*H*W,) uint32 (:func:`_ycc4`)."""
     key = ("tables4", p["shadow_min"], p["shadow_max"], p["luma_margin"])
     if cache is not None and key in cache:
         return cache[key]
@@ -391,8 +393,8 @@ def _masks(images: np.ndarray, backgrounds: list[Background], p: dict, cache: di
     t2 = np.append(np.floor(np.float32(t) * np.float32(t)), np.inf).astype(np.float32)
     half = np.zeros(st.shape + (3,), np.uint8)
     for c, (r0, r1, c0, c1), t0 in zip(st.cams, st.boxes, st.top):
-        half[t0: t0 + r1 - r0, st.gap: st.gap + c1 - c0] = cv2.resize(
-            images[c, 2 * r0: 2 * r1, 2 * c0: 2 * c1], (c1 - c0, r1 - r0), interpolation=cv2.INTER_NEAREST)
+        cv2.resize(images[c, 2 * r0: 2 * r1, 2 * c0: 2 * c1], (c1 - c0, r1 - r0),
+                   dst=half[t0: t0 + r1 - r0, st.gap: st.gap + c1 - c0], interpolation=cv2.INTER_NEAREST)
     ycc = to_ycc(half)
     bgc = _paste(st, tab["half"], _NEUTRAL)
     d2 = _chroma_d2(ycc, bgc)
@@ -441,25 +443,28 @@ def _masks(images: np.ndarray, backgrounds: list[Background], p: dict, cache: di
     return out
 
 
-def _between(m8: np.ndarray, inside: np.ndarray, extra: np.ndarray | None = None
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The outline's samples of the half-resolution mask ``m8``: rows and columns of those with a
-    4-neighbour that differs (or nonzero in ``extra``, uint8), whose 2x2 blocks of full-resolution
-    pixels are re-decided, and of the other samples whose 2x2 block of samples (the sample, its
-    right, lower and lower-right neighbours) disagrees, whose pixel between them (lower right) is;
-    only samples nonzero in ``inside`` (uint8). Raster order, int64."""
+def _between(m8: np.ndarray, inside: np.ndarray, extra: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+    """The outline's samples of the half-resolution mask ``m8``: rows and columns (int64) of first
+    the ``nb`` samples with a 4-neighbour that differs (or nonzero in ``extra``, uint8), whose 2x2
+    blocks of full-resolution pixels are re-decided, then the other samples whose 2x2 block of
+    samples (the sample, its right, lower and lower-right neighbours) disagrees, whose pixel between
+    them (lower right) is; only samples nonzero in ``inside`` (uint8); each part in raster order."""
     ds = cv2.morphologyEx(m8, cv2.MORPH_GRADIENT, _CROSS)  # (the border: neutral)
     if extra is not None:
-        ds |= extra
-    ds &= inside
-    r, c = _nonzero_rc(ds)
+        cv2.bitwise_or(ds, extra, dst=ds)
+    cv2.bitwise_and(ds, inside, dst=ds)
     # a sample without a 4-neighbour that differs, in a block that disagrees: its lower-right
     # neighbour differs (the last row and column: never, they are outside the regions)
     dd = np.zeros_like(m8)
-    dd[:-1, :-1] = cv2.bitwise_xor(m8[:-1, :-1], m8[1:, 1:])
-    dd &= inside
-    r2, c2 = _nonzero_rc(cv2.subtract(dd, ds))
-    return r, c, r2, c2
+    cv2.bitwise_xor(m8[:-1, :-1], m8[1:, 1:], dst=dd[:-1, :-1])
+    cv2.bitwise_and(dd, inside, dst=dd)
+    pts = [cv2.findNonZero(a) for a in (ds, cv2.subtract(dd, ds))]
+    nb = 0 if pts[0] is None else len(pts[0])
+    pts = [x.reshape(-1, 2) for x in pts if x is not None]
+    if not pts:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), 0
+    pts = np.concatenate(pts).T.astype(np.int64, order="C")
+    return pts[1], pts[0], nb
 
 
 def _partner_luma(c0: np.ndarray, c1: np.ndarray, c2: np.ndarray, yp: np.ndarray, ybe: np.ndarray,
@@ -470,11 +475,21 @@ def _partner_luma(c0: np.ndarray, c1: np.ndarray, c2: np.ndarray, yp: np.ndarray
     go to the first). Selections by arithmetic: ``np.where`` on unpredictable masks is slow."""
     dp, ac = yp - ybe, np.clip(a_c, -0.5, 1.5)
     off = np.float32(1e-3) - ybe  # (a candidate equal to the backdrop: a large coverage, not a division by 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        e0, e1, e2 = (np.abs(np.clip(dp / (c + off), -0.5, 1.5) - ac) for c in (c0, c1, c2))
-    b1 = e1 < e0
-    best = c0 + b1 * (c1 - c0)
-    return best + (e2 < np.minimum(e0, e1)) * (c2 - best)
+    e = []
+    for c in (c0, c1, c2):  # |clip(dp / (c + off), -0.5, 1.5) - ac|, in place
+        t = c + off
+        with np.errstate(divide="ignore", invalid="ignore"):
+            np.divide(dp, t, out=t)
+        np.clip(t, -0.5, 1.5, out=t)
+        t -= ac
+        e.append(np.abs(t, out=t))
+    e0, e1, e2 = e
+    d = c1 - c0
+    d *= e1 < e0
+    best = d.__iadd__(c0)  # c0 + (e1 < e0) * (c1 - c0)
+    d = c2 - best
+    d *= e2 < np.minimum(e0, e1, out=e0)
+    return d.__iadd__(best)
 
 
 def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, bgY: np.ndarray,
@@ -486,13 +501,11 @@ def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, b
     beyond the outline's neighbours.
 
     The window sums are gathered once per sample (a block's four pixels share them); the pixels are
-    in the order: the blocks' upper-left, upper-right, lower-left, lower-right pixels, then the
-    single pixels (the result does not depend on the order)."""
-    r, c, r2, c2 = _between(m8, st.inside, extra)  # (not the gaps: a region may touch its image's edge)
-    nb = len(r)
-    if not nb + len(r2):
+    read and written by pairs (a block's upper and lower two, :func:`_get`; the result does not
+    depend on the order)."""
+    rs, cs, nb = _between(m8, st.inside, extra)  # (not the gaps: a region may touch its image's edge)
+    if not len(rs):
         return
-    rs, cs = np.concatenate([r, r2]), np.concatenate([c, c2])  # the samples
     w = p["window"]
     hw, Wf = m8.shape[1], full.shape[1]
     H, W = images.shape[1:3]
@@ -515,23 +528,30 @@ def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, b
     s = np.clip((F[4] + 0.5) / (F[5] + 0.5), 0.3, 1.3)  # (1 without backdrop samples)
     crf, cbf, mean = F[1] * inv - 128.0, F[2] * inv - 128.0, F[0] * inv
 
-    def per_pixel(x: np.ndarray) -> np.ndarray:  # the samples' values at their pixels
-        xb = x[:nb]
-        return np.concatenate([xb, xb, xb, xb, x[nb:]])
+    def per_pixel(x: np.ndarray) -> np.ndarray:  # the samples' values at their pixels (order: _put)
+        xb = np.repeat(x[:nb], 2)
+        return np.concatenate([xb, xb, x[nb:]])
 
-    # the pixels' flat indices in the images (g) and in the full-resolution stack (fidx)
+    # the pixels: in the images, in the full-resolution stack (pairs: first pixel // 2)
     row0 = (st.row_cam * H + 2 * st.row_img) * W + 2 * st.col_off  # (a stack row's first pixel in the images)
     gs = np.take(row0, rs) + 2 * cs
     fs = 2 * rs * Wf + 2 * cs
-    gb, fb = gs[:nb], fs[:nb]
-    g = np.concatenate([gb, gb + 1, gb + W, gb + (W + 1), gs[nb:] + (W + 1)])
-    fidx = np.concatenate([fb, fb + 1, fb + Wf, fb + (Wf + 1), fs[nb:] + (Wf + 1)])
-    px = cv2.split(to_ycc(np.take(images.reshape(-1).view(_V3), g)[None].view(np.uint8).reshape(1, -1, 3)))
-    bgp = cv2.split(np.take(tab["ycc4"], g).view(np.uint8).reshape(1, -1, 4))
+    fb = fs[:nb] // 2
+    fidx = (fb, fb + Wf // 2, fs[nb:] + (Wf + 1))
+    gb, gd = gs[:nb], gs[nb:] + (W + 1)
+    if W % 2 == 0:
+        gidx = (gb // 2, (gb + W) // 2, gd)
+        rgb, bg4 = _get(images.reshape(-1).view(_V3), gidx), _get(tab["ycc4"], gidx)
+    else:  # (a pixel pair is not one item of the images)
+        pair = lambda g0: np.stack([g0, g0 + 1], axis=1).reshape(-1)  # noqa: E731
+        g = np.concatenate([pair(gb), pair(gb + W), gd])
+        rgb, bg4 = np.take(images.reshape(-1).view(_V3), g), np.take(tab["ycc4"], g)
+    px = cv2.split(to_ycc(rgb.view(np.uint8).reshape(1, -1, 3)))
+    bgp = cv2.split(bg4.view(np.uint8).reshape(1, -1, 4))
     yp, crp, cbp = (a.reshape(-1).astype(np.float32) for a in px)
     crp -= 128.0
     cbp -= 128.0
-    s, crf, cbf, mean, ok = (per_pixel(a) for a in (s, crf, cbf, mean, ok))
+    s, crf, cbf, mean = (per_pixel(a) for a in (s, crf, cbf, mean))
     ybe, bre, bbe = (s * a.reshape(-1).view(t).astype(np.float32) for a, t in zip(bgp[:3], (np.uint8, np.int8, np.int8)))
     ecr, ecb = crf - bre, cbf - bbe
     n2 = np.maximum(ecr * ecr + ecb * ecb, 1e-3)
@@ -542,8 +562,8 @@ def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, b
     # in the other, 0 elsewhere
     y16 = px[0].reshape(-1).astype(np.uint16)
     band = np.zeros(full.shape + (2,), np.uint8)
-    band.reshape(-1).view(np.uint16)[fidx] = y16 | ((255 - y16) << 8)  # (little-endian: the luma first)
-    hl = np.take(cv2.dilate(band, _square(1)).reshape(-1).view(np.uint16), fidx)
+    _put(band.reshape(-1).view(np.uint16), fidx, y16 | ((255 - y16) << 8))  # (little-endian: the luma first)
+    hl = _get(cv2.dilate(band, _square(1)).reshape(-1).view(np.uint16), fidx)
     hi = (hl & 255).astype(np.float32)
     lo = (255 - (hl >> 8)).astype(np.float32)
     dy = _partner_luma(mean, lo, hi, yp, ybe, a_c) + (np.float32(1e-3) - ybe)
@@ -553,15 +573,42 @@ def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, b
     w_y = 1.0 / (p["luma_noise"] ** 2 / (dy * dy) + p["luma_bias"] ** 2)
     w_c = 1.0 / (p["chroma_noise"] ** 2 / n2 + p["chroma_blur"] ** 2)
     alpha = (w_y * a_y + w_c * a_c) / (w_y + w_c)
-    fidx = fidx[ok]
-    alpha = alpha[ok]
+    if not ok.all():  # (without foreground samples in the window: left as they are)
+        alpha = alpha[per_pixel(ok)]
+        fidx = (fidx[0][ok[:nb]], fidx[1][ok[:nb]], fidx[2][ok[nb:]])
+    f8 = full.reshape(-1)
     if p["smooth"] > 0:  # the coverage image (0..255) smoothed by a Gaussian (the gaps wider than its reach)
         a = full * np.uint8(255)
-        a.reshape(-1)[fidx] = np.clip(alpha * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        _put(a.reshape(-1), fidx, np.clip(alpha * 255.0 + 0.5, 0, 255).astype(np.uint8))
         r = _smooth_radius(p)
         k = cv2.getGaussianKernel(2 * r + 1, p["smooth"], cv2.CV_32F) / np.float32(np.sqrt(255.0))
-        alpha = np.take(cv2.sepFilter2D(a, cv2.CV_32F, k, k, borderType=cv2.BORDER_CONSTANT).reshape(-1), fidx)
-    full.reshape(-1)[fidx] = alpha > p["coverage"]
+        alpha = _get(cv2.sepFilter2D(a, cv2.CV_32F, k, k, borderType=cv2.BORDER_CONSTANT).reshape(-1), fidx)
+    _put(f8, fidx, (alpha > p["coverage"]).view(np.uint8))
+
+
+_PAIRS = {1: np.uint16, 2: np.uint32, 4: np.uint64, 3: np.dtype("V6")}
+
+
+def _pairs(flat: np.ndarray) -> np.ndarray:
+    """A flat per-pixel array seen as pixel pairs (items of twice the size)."""
+    return flat.view(_PAIRS[flat.dtype.itemsize])
+
+
+def _get(flat: np.ndarray, idx: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    """The items of a flat per-pixel array at the outline's pixels ``idx``: the pairs (the upper and
+    the lower pixels of the blocks, each pair as the index of its first pixel // 2) and the single
+    pixels; in the order: upper pairs, lower pairs (each pair's two pixels in a row), singles."""
+    pairs = _pairs(flat)
+    return np.concatenate([np.take(pairs, idx[0]).view(flat.dtype), np.take(pairs, idx[1]).view(flat.dtype),
+                           np.take(flat, idx[2])])
+
+
+def _put(flat: np.ndarray, idx: tuple[np.ndarray, np.ndarray, np.ndarray], values: np.ndarray) -> None:
+    """Write ``values`` (of the flat array's type, in :func:`_get`'s order) at the pixels ``idx``."""
+    pairs, n = _pairs(flat), 2 * len(idx[0])
+    pairs[idx[0]] = values[:n].view(pairs.dtype)
+    pairs[idx[1]] = values[n: 2 * n].view(pairs.dtype)
+    flat[idx[2]] = values[2 * n:]
 
 
 def chroma_mask(image: np.ndarray, background: Background, coarse: np.ndarray | None = None,
