@@ -28,9 +28,16 @@
    side of the backdrop). The two estimates are averaged with inverse-variance weights: noise
    (``luma_noise``, ``chroma_noise`` levels) over contrast, plus a floor for the luma partner's
    error (``luma_bias``) and for the chroma's blur (``chroma_blur``: 4:2:0 chroma is a 2x2 mean,
-   so the chroma of an outline pixel is partly its neighbours'; the luma is the sharp one). The
-   coverage image (the samples' 0/1 elsewhere) is smoothed by a Gaussian of ``smooth`` pixels;
-   pixels above ``coverage`` are foreground. A pixel whose centre is covered can show a coverage
+   so the chroma of an outline pixel is partly its neighbours'; the luma is the sharp one).
+   The floor's shadows (contact shadows under the feet are darker than the backdrop samples
+   nearby, and a dark partner explains them as a mix): a pixel whose chroma is the backdrop's
+   scaled by its own shade factor (luma / background luma, within the shadow range; residual under
+   ``shadow_tolerance``), no more than ``shadow_depth`` below the nearby backdrop's factor and with
+   no pixel around lighter by more than ``shadow_step`` (in a shadow the factor is smooth; a mixed
+   outline pixel of a dark object has the lit backdrop next to it, and 4:2:0 mixes its chroma) is
+   the backdrop: coverage 0 (``shadow_step`` 0: not used). The coverage image (the samples' 0/1
+   elsewhere) is smoothed by a Gaussian of ``smooth`` pixels; pixels above ``coverage`` are
+   foreground. A pixel whose centre is covered can show a coverage
    of 0.5 (the image's pixel is a 2x2 sub-sample mean): ``coverage`` below 0.5 keeps those (recall
    first), at the price of about half of them being one pixel too many.
 
@@ -72,6 +79,8 @@ DEFAULTS: dict[str, Any] = {
     "coverage": 0.35,
     "gap_chroma": 2.0,
     "gap_luma": 0.12,
+    "shadow_step": 0.2,
+    "shadow_depth": 0.35,
 }
 
 
@@ -552,7 +561,8 @@ def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, b
     crp -= 128.0
     cbp -= 128.0
     s, crf, cbf, mean = (per_pixel(a) for a in (s, crf, cbf, mean))
-    ybe, bre, bbe = (s * a.reshape(-1).view(t).astype(np.float32) for a, t in zip(bgp[:3], (np.uint8, np.int8, np.int8)))
+    bgy, bgr, bgb = (a.reshape(-1).view(t).astype(np.float32) for a, t in zip(bgp[:3], (np.uint8, np.int8, np.int8)))
+    ybe, bre, bbe = s * bgy, s * bgr, s * bgb
     ecr, ecb = crf - bre, cbf - bbe
     n2 = np.maximum(ecr * ecr + ecb * ecb, 1e-3)
     a_c = ((crp - bre) * ecr + (cbp - bbe) * ecb) / n2
@@ -573,6 +583,19 @@ def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, b
     w_y = 1.0 / (p["luma_noise"] ** 2 / (dy * dy) + p["luma_bias"] ** 2)
     w_c = 1.0 / (p["chroma_noise"] ** 2 / n2 + p["chroma_blur"] ** 2)
     alpha = (w_y * a_y + w_c * a_c) / (w_y + w_c)
+    if p["shadow_step"] > 0:
+        # the floor's shadow (contact shadows under the feet, darker than the backdrop nearby): a
+        # pixel whose chroma is the backdrop's scaled by its own shade factor, that factor within the
+        # shadow range, no pixel around lighter by more than shadow_step and not darker than the
+        # backdrop nearby by more than shadow_depth. A mixed outline pixel of a dark object fails the
+        # first (4:2:0: the chroma is its neighbours' too), or has a lighter backdrop pixel next to it
+        inv_bg = 1.0 / np.maximum(bgy, 1.0)
+        shade = yp * inv_bg  # (the lightest pixel around: its luma over this pixel's background luma)
+        sh = (shade > p["shadow_min"]) & (shade < p["shadow_max"]) & (shade >= s - np.float32(p["shadow_depth"]))
+        sh &= shade >= hi * inv_bg - np.float32(p["shadow_step"])
+        i = np.flatnonzero(sh)
+        er, eb = np.take(crp, i) - shade[i] * np.take(bgr, i), np.take(cbp, i) - shade[i] * np.take(bgb, i)
+        alpha[i[er * er + eb * eb < np.float32(p["shadow_tolerance"] ** 2)]] = 0.0
     if not ok.all():  # (without foreground samples in the window: left as they are)
         alpha = alpha[per_pixel(ok)]
         fidx = (fidx[0][ok[:nb]], fidx[1][ok[:nb]], fidx[2][ok[nb:]])
@@ -648,7 +671,7 @@ def check_params(params: dict[str, Any]) -> dict[str, Any]:
     p = {**DEFAULTS, **params}
     for k in ("noise_factor", "min_threshold", "max_threshold", "shadow_min", "shadow_max", "shadow_tolerance",
               "luma_margin", "luma_noise", "luma_bias", "chroma_noise", "chroma_blur", "smooth", "coverage",
-              "gap_chroma", "gap_luma"):
+              "gap_chroma", "gap_luma", "shadow_step", "shadow_depth"):
         v = p[k]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1000:
             raise GraphError(f"silhouette.chroma: {k} must be a non-negative number, got {v!r}")
@@ -684,7 +707,7 @@ class ChromaSilhouette(FrameStage):
 
     name = "silhouette.chroma"
     inputs = ("frames/image",)
-    version = "3"  # 3: outline coverage from the luma partner chosen per pixel (outputs differ from 2)
+    version = "4"  # 4: the floor's shadows on the outline left out (outputs differ from 3)
 
     def __init__(self, **params: Any) -> None:
         super().__init__(**check_params(params))
