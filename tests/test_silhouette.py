@@ -136,6 +136,46 @@ def test_black_stripes_on_a_dark_wall(light, wall):
         assert recall >= 0.995 and iou >= 0.92 and off <= 0.01 * true.sum(), (seed, recall, iou, off)
 
 
+def _shoe_in_a_shadow(seed: int, H: int = 120, W: int = 160):
+    """A dark neutral shoe (an ellipse) on a green floor, in the soft shadow it casts (the floor's
+    colour scaled, darkest under the shoe), each pixel the mean of 2x2 sub-samples, 4:2:0 JPEG:
+    image, background and true mask (the pixel centre inside)."""
+    rng = np.random.default_rng(seed)
+    floor = np.float32(rng.uniform([30, 90, 35], [60, 140, 70]))
+    shoe = np.float32(rng.uniform(20, 60)) * np.ones(3, np.float32)
+    cx, cy, ang = W / 2 + rng.uniform(-3, 3), H / 2 + rng.uniform(-3, 3), rng.uniform(0, np.pi)
+    c, s = np.cos(ang), np.sin(ang)
+
+    def inside(yy, xx):
+        u, v = (xx - cx) * c + (yy - cy) * s, -(xx - cx) * s + (yy - cy) * c
+        return (u / 14.0) ** 2 + (v / 5.5) ** 2 < 1
+
+    yy, xx = np.mgrid[0:2 * H, 0:2 * W] / 2.0 + 0.25
+    shade = 1 - 0.5 * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * 9.0 ** 2))
+    sub = np.where(inside(yy, xx)[..., None], shoe, floor * shade[..., None])
+    img = sub.reshape(H, 2, W, 2, 3).mean(axis=(1, 3)) + rng.normal(0, 2.0, (H, W, 3))
+    bg = floor + rng.normal(0, 2.0, (H, W, 3))
+    as8 = lambda a: _jpeg420(np.clip(a, 0, 255).astype(np.uint8))  # noqa: E731
+    return as8(img), as8(bg), inside(*(np.mgrid[0:H, 0:W] + 0.5))
+
+
+def test_contact_shadow_of_a_dark_shoe_is_backdrop():
+    # the shadow next to the shoe is darker than the backdrop samples nearby, and the dark shoe as
+    # a luma partner explains it as a mix: without the floor-shadow rule the outline swells into it
+    with_rule, without = [], []
+    for seed in range(6):
+        img, bg, true = _shoe_in_a_shadow(seed)
+        b = Background.from_rgb(bg)
+        with_rule.append(scores(chroma_mask(img, b), true))
+        without.append(scores(chroma_mask(img, b, shadow_step=0.0), true))
+    with_rule, without = np.array(with_rule), np.array(without)
+    gain = with_rule[:, 1] - without[:, 1]
+    assert (gain >= 0).all() and gain.mean() >= 0.02, (with_rule, without)
+    # the shoe's own outline kept (in this deep shadow its luma is the shadow's: the hardest case)
+    assert with_rule[:, 0].min() >= 0.985 and with_rule[:, 0].mean() >= 0.995, with_rule
+    assert (with_rule[:, 2] <= without[:, 2]).all()
+
+
 def test_partner_luma_agrees_with_the_chroma():
     from dancestream.stages.silhouette import _partner_luma
 

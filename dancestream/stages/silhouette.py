@@ -34,8 +34,8 @@
    scaled by its own shade factor (luma / background luma, within the shadow range; residual under
    ``shadow_tolerance``), no more than ``shadow_depth`` below the nearby backdrop's factor and with
    no pixel around lighter by more than ``shadow_step`` (in a shadow the factor is smooth; a mixed
-   outline pixel of a dark object has the lit backdrop next to it, and 4:2:0 mixes its chroma) is
-   the backdrop: coverage 0 (``shadow_step`` 0: not used). The coverage image (the samples' 0/1
+   outline pixel of a dark object has the lit backdrop next to it, and 4:2:0 mixes its chroma),
+   unless the chroma's coverage is above 0.5, is the backdrop: coverage 0 (``shadow_step`` 0: not used). The coverage image (the samples' 0/1
    elsewhere) is smoothed by a Gaussian of ``smooth`` pixels; pixels above ``coverage`` are
    foreground. A pixel whose centre is covered can show a coverage
    of 0.5 (the image's pixel is a 2x2 sub-sample mean): ``coverage`` below 0.5 keeps those (recall
@@ -49,6 +49,7 @@ result does not depend on the others (the same alone or with them).
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -375,6 +376,16 @@ def _shadow(px: np.ndarray, bgp: np.ndarray, p: dict) -> np.ndarray:
     return (Yc > bgp[:, 4]) & (Yc < bgp[:, 5]) & (s_c > lo - 0.1) & ((er * er + eb * eb) < p["shadow_tolerance"] ** 2)
 
 
+@functools.lru_cache(maxsize=8)
+def _smoothing_kernel(sigma: float) -> np.ndarray:
+    """The smoothing's 1-d Gaussian (radius :func:`_smooth_radius`) over sqrt(255): the coverage
+    image holds 0..255, the smoothed one 0..1."""
+    r = _smooth_radius({"smooth": sigma})
+    k = cv2.getGaussianKernel(2 * r + 1, sigma, cv2.CV_32F) / np.float32(np.sqrt(255.0))
+    k.setflags(write=False)
+    return k
+
+
 def _smooth_radius(p: dict) -> int:
     """Radius of the smoothing kernel (1.5 sigma: the weights beyond are below 1/50 of the centre's)."""
     return max(int(np.ceil(1.5 * p["smooth"])), 1)
@@ -593,9 +604,13 @@ def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, b
         shade = yp * inv_bg  # (the lightest pixel around: its luma over this pixel's background luma)
         sh = (shade > p["shadow_min"]) & (shade < p["shadow_max"]) & (shade >= s - np.float32(p["shadow_depth"]))
         sh &= shade >= hi * inv_bg - np.float32(p["shadow_step"])
-        i = np.flatnonzero(sh)
-        er, eb = np.take(crp, i) - shade[i] * np.take(bgr, i), np.take(cbp, i) - shade[i] * np.take(bgb, i)
-        alpha[i[er * er + eb * eb < np.float32(p["shadow_tolerance"] ** 2)]] = 0.0
+        er, eb = crp - shade * bgr, cbp - shade * bgb
+        er *= er
+        eb *= eb
+        er += eb
+        sh &= er < np.float32(p["shadow_tolerance"] ** 2)
+        sh &= a_c < 0.5  # (not where the chroma says mostly foreground: a dark object's outline in a deep shadow)
+        alpha[sh] = 0.0
     if not ok.all():  # (without foreground samples in the window: left as they are)
         alpha = alpha[per_pixel(ok)]
         fidx = (fidx[0][ok[:nb]], fidx[1][ok[:nb]], fidx[2][ok[nb:]])
@@ -603,8 +618,7 @@ def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, b
     if p["smooth"] > 0:  # the coverage image (0..255) smoothed by a Gaussian (the gaps wider than its reach)
         a = full * np.uint8(255)
         _put(a.reshape(-1), fidx, np.clip(alpha * 255.0 + 0.5, 0, 255).astype(np.uint8))
-        r = _smooth_radius(p)
-        k = cv2.getGaussianKernel(2 * r + 1, p["smooth"], cv2.CV_32F) / np.float32(np.sqrt(255.0))
+        k = _smoothing_kernel(p["smooth"])
         alpha = _get(cv2.sepFilter2D(a, cv2.CV_32F, k, k, borderType=cv2.BORDER_CONSTANT).reshape(-1), fidx)
     _put(f8, fidx, (alpha > p["coverage"]).view(np.uint8))
 
