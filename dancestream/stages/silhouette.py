@@ -81,7 +81,7 @@ DEFAULTS: dict[str, Any] = {
     "gap_chroma": 2.0,
     "gap_luma": 0.12,
     "shadow_step": 0.2,
-    "shadow_depth": 0.5,
+    "shadow_depth": 0.35,
 }
 
 
