@@ -35,11 +35,11 @@
    ``shadow_tolerance``), no more than ``shadow_depth`` below the nearby backdrop's factor and with
    no pixel around lighter by more than ``shadow_step`` (in a shadow the factor is smooth; a mixed
    outline pixel of a dark object has the lit backdrop next to it, and 4:2:0 mixes its chroma),
-   unless the chroma's coverage is above 0.5, is the backdrop: coverage 0 (``shadow_step`` 0: not used). The coverage image (the samples' 0/1
-   elsewhere) is smoothed by a Gaussian of ``smooth`` pixels; pixels above ``coverage`` are
-   foreground. A pixel whose centre is covered can show a coverage
-   of 0.5 (the image's pixel is a 2x2 sub-sample mean): ``coverage`` below 0.5 keeps those (recall
-   first), at the price of about half of them being one pixel too many.
+   unless the chroma's coverage is above 0.5, is the backdrop: coverage 0 (``shadow_step`` 0: not
+   used). The coverage image (the samples' 0/1 elsewhere) is smoothed by a Gaussian of ``smooth``
+   pixels; pixels above ``coverage`` are foreground. A pixel whose centre is covered can show a
+   coverage of 0.5 (the image's pixel is a 2x2 sub-sample mean): ``coverage`` below 0.5 keeps
+   those (recall first), at the price of about half of them being one pixel too many.
 
 Speed: a chroma test on every fourth pixel gives each camera's region of interest (its box plus a
 margin); the half-resolution regions of all cameras of a frame are stacked into one image,
@@ -432,7 +432,8 @@ def _masks(images: np.ndarray, backgrounds: list[Background], p: dict, cache: di
     if len(rr):
         g = (st.row_cam[rr] * hh + st.row_img[rr]) * hw + cc + st.col_off[rr]
         hidx = rr * st.shape[1] + cc
-        px, bgp = np.take(ycc.reshape(-1).view(_V3), hidx).view(np.uint8).reshape(-1, 3), np.take(tab["packed_h"], g, axis=0)
+        px = np.take(ycc.reshape(-1).view(_V3), hidx).view(np.uint8).reshape(-1, 3)
+        bgp = np.take(tab["packed_h"], g, axis=0)
         sh = _shadow(px, bgp, p)
         m.reshape(-1)[hidx[sh]] = False
         if p["refine"] and p["gap_chroma"] > 0:
@@ -538,9 +539,9 @@ def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, b
     depth = cv2.CV_16U if w <= 5 else cv2.CV_32F
     box = lambda a: cv2.boxFilter(a, depth, (w, w), normalize=False, borderType=cv2.BORDER_CONSTANT)  # noqa: E731
     hidx = rs * hw + cs
-    F = np.concatenate([np.take(box(cv2.multiply(ycc, cv2.merge([wt, wt, wt]), dtype=cv2.CV_16U)).reshape(-1, 3), hidx, axis=0),
-                        np.take(box(cv2.merge([wt, cv2.multiply(Y8, sbg), cv2.multiply(bgY, sbg)])).reshape(-1, 3), hidx,
-                                axis=0)], axis=1)
+    fg = box(cv2.multiply(ycc, cv2.merge([wt, wt, wt]), dtype=cv2.CV_16U)).reshape(-1, 3)
+    back = box(cv2.merge([wt, cv2.multiply(Y8, sbg), cv2.multiply(bgY, sbg)])).reshape(-1, 3)
+    F = np.concatenate([np.take(fg, hidx, axis=0), np.take(back, hidx, axis=0)], axis=1)
     F = np.ascontiguousarray(F.astype(np.float32).T)
     # per sample: the weight's presence, the foreground's mean and the backdrop's shadow / exposure factor
     ok = F[3] > 0.5
