@@ -28,11 +28,18 @@
    side of the backdrop). The two estimates are averaged with inverse-variance weights: noise
    (``luma_noise``, ``chroma_noise`` levels) over contrast, plus a floor for the luma partner's
    error (``luma_bias``) and for the chroma's blur (``chroma_blur``: 4:2:0 chroma is a 2x2 mean,
-   so the chroma of an outline pixel is partly its neighbours'; the luma is the sharp one). The
-   coverage image (the samples' 0/1 elsewhere) is smoothed by a Gaussian of ``smooth`` pixels;
-   pixels above ``coverage`` are foreground. A pixel whose centre is covered can show a coverage
-   of 0.5 (the image's pixel is a 2x2 sub-sample mean): ``coverage`` below 0.5 keeps those (recall
-   first), at the price of about half of them being one pixel too many.
+   so the chroma of an outline pixel is partly its neighbours'; the luma is the sharp one).
+   The floor's shadows (contact shadows under the feet are darker than the backdrop samples
+   nearby, and a dark partner explains them as a mix): a pixel whose chroma is the backdrop's
+   scaled by its own shade factor (luma / background luma, within the shadow range; residual under
+   ``shadow_tolerance``), no more than ``shadow_depth`` below the nearby backdrop's factor and with
+   no pixel around lighter by more than ``shadow_step`` (in a shadow the factor is smooth; a mixed
+   outline pixel of a dark object has the lit backdrop next to it, and 4:2:0 mixes its chroma),
+   unless the chroma's coverage is above 0.5, is the backdrop: coverage 0 (``shadow_step`` 0: not
+   used). The coverage image (the samples' 0/1 elsewhere) is smoothed by a Gaussian of ``smooth``
+   pixels; pixels above ``coverage`` are foreground. A pixel whose centre is covered can show a
+   coverage of 0.5 (the image's pixel is a 2x2 sub-sample mean): ``coverage`` below 0.5 keeps
+   those (recall first), at the price of about half of them being one pixel too many.
 
 Speed: a chroma test on every fourth pixel gives each camera's region of interest (its box plus a
 margin); the half-resolution regions of all cameras of a frame are stacked into one image,
@@ -42,6 +49,7 @@ result does not depend on the others (the same alone or with them).
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -72,6 +80,8 @@ DEFAULTS: dict[str, Any] = {
     "coverage": 0.35,
     "gap_chroma": 2.0,
     "gap_luma": 0.12,
+    "shadow_step": 0.2,
+    "shadow_depth": 0.35,
 }
 
 
@@ -184,6 +194,9 @@ def _square(r: int) -> np.ndarray:
 _SQUARES = (np.arange(256, dtype=np.float32) ** 2).reshape(1, 256)
 _CHROMA_SUM = np.array([[0.0, 1.0, 1.0]], np.float32)
 _NEUTRAL = np.array([0, 128, 128], np.uint8)  # YCrCb of black: the stacked image's padding
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+_BLOCK = np.ones((2, 2), np.uint8)
+_V3 = np.dtype("V3")  # a pixel's 3 bytes as one item (numpy's take of (N, 3) rows is slower)
 
 
 def _chroma_d2(ycc: np.ndarray, background_ycc: np.ndarray) -> np.ndarray:
@@ -217,7 +230,7 @@ def auto_threshold(coarse: np.ndarray, p: dict) -> float:
 
 def _auto_thresholds(d2: np.ndarray, p: dict) -> np.ndarray:
     """:func:`auto_threshold` of each camera from squared quarter-resolution distances ``(C, h, w)``."""
-    q = d2.reshape(len(d2), -1)
+    q = d2.reshape(len(d2), -1).astype(np.int32)  # (exact integers: the same order, a faster partition)
     med = np.sqrt(np.partition(q, q.shape[1] // 2, axis=1)[:, q.shape[1] // 2].astype(np.float32))
     return np.clip(p["noise_factor"] * med, p["min_threshold"], p["max_threshold"])
 
@@ -235,27 +248,25 @@ def _rois(d2: np.ndarray, half_shape: tuple[int, int], p: dict) -> list[tuple[in
     hit = np.zeros((C, h + 1, w), np.uint8)  # (a zero row after each camera's)
     hit[:, :h] = d2 > np.float32(p["min_threshold"]) ** 2
     n = cv2.boxFilter(hit.reshape(-1, w), cv2.CV_8U, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    hit = (hit.reshape(-1, w) & (n > 1)).reshape(C, h + 1, w)[:, :h].astype(bool)
+    hit = cv2.bitwise_and(hit.reshape(-1, w), (n > 1).view(np.uint8)).reshape(C, h + 1, w)[:, :h]
     rows, cols = hit.any(axis=2), hit.any(axis=1)
     m = _reach(p) + 2  # (+ the samples at every fourth pixel: thin parts between them)
     hh, hw = half_shape
-    out = []
-    for r, c in zip(rows, cols):
-        if not r.any():
-            out.append(None)
-            continue
-        y0, y1 = int(r.argmax()), len(r) - int(r[::-1].argmax())
-        x0, x1 = int(c.argmax()), len(c) - int(c[::-1].argmax())
-        out.append((max(2 * y0 - m, 0), min(2 * y1 + m, hh), max(2 * x0 - m, 0), min(2 * x1 + m, hw)))
-    return out
+    found = rows.any(axis=1).tolist()
+    y0, y1 = rows.argmax(axis=1).tolist(), (h - rows[:, ::-1].argmax(axis=1)).tolist()
+    x0, x1 = cols.argmax(axis=1).tolist(), (w - cols[:, ::-1].argmax(axis=1)).tolist()
+    return [(max(2 * y0[c] - m, 0), min(2 * y1[c] + m, hh), max(2 * x0[c] - m, 0), min(2 * x1[c] + m, hw))
+            if found[c] else None for c in range(C)]
 
 
 def _tables(backgrounds: list[Background], p: dict, cache: dict | None) -> dict:
     """The backgrounds' per-pixel tables for parameters ``p``, stacked over cameras (cached in
     ``cache``): YCrCb at half and quarter resolution ``half`` (C, h, w, 3), ``quarter``; at half
-    resolution the integer luma bounds ``dark`` and ``bright`` (C, h, w) uint8 and the float rows
-    ``packed_h`` (C*h*w, 8): cr, cb, ur, ub, lo * y, hi * y, y, 0; at full resolution ``ycc`` (C*H*W, 3)."""
-    key = ("tables", p["shadow_min"], p["shadow_max"], p["luma_margin"])
+    resolution the integer luma bounds ``dark``, ``bright``, ``shadow_lo``, ``shadow_hi`` (C, h, w)
+    uint8 and the float rows
+    ``packed_h`` (C*h*w, 8): cr, cb, ur, ub, lo * y, hi * y, y, 0; at full resolution ``ycc4``
+    (C*H*W,) uint32 (:func:`_ycc4`)."""
+    key = ("tables4", p["shadow_min"], p["shadow_max"], p["luma_margin"])
     if cache is not None and key in cache:
         return cache[key]
     for bg in backgrounds:
@@ -276,10 +287,18 @@ def _tables(backgrounds: list[Background], p: dict, cache: dict | None) -> dict:
          # integer luma bounds of a shadow: Y > lo * y iff Y > floor(lo * y), Y < hi * y iff Y < ceil(hi * y)
          "shadow_lo": np.stack([half(np.clip(np.floor(b[0]), 0, 255).astype(np.uint8)) for b in bounds]),
          "shadow_hi": np.stack([half(np.clip(np.ceil(b[1]), 0, 255).astype(np.uint8)) for b in bounds]),
-         "packed_h": np.concatenate(packed), "ycc": np.stack([bg.ycc for bg in backgrounds]).reshape(-1, 3)}
+         "packed_h": np.concatenate(packed), "ycc4": _ycc4(np.stack([bg.ycc for bg in backgrounds]))}
     if cache is not None:
         cache[key] = t
     return t
+
+
+def _ycc4(ycc: np.ndarray) -> np.ndarray:
+    """YCrCb images ``(..., 3)`` uint8 as one uint32 per pixel: bytes Y, Cr - 128 and Cb - 128 (int8), 0."""
+    out = np.zeros(ycc.shape[:-1] + (4,), np.uint8)
+    out[..., 0] = ycc[..., 0]
+    out[..., 1:3] = ycc[..., 1:] ^ np.uint8(128)  # (two's complement of v - 128)
+    return out.reshape(-1).view(np.uint32)
 
 
 @dataclass
@@ -357,6 +376,16 @@ def _shadow(px: np.ndarray, bgp: np.ndarray, p: dict) -> np.ndarray:
     return (Yc > bgp[:, 4]) & (Yc < bgp[:, 5]) & (s_c > lo - 0.1) & ((er * er + eb * eb) < p["shadow_tolerance"] ** 2)
 
 
+@functools.lru_cache(maxsize=8)
+def _smoothing_kernel(sigma: float) -> np.ndarray:
+    """The smoothing's 1-d Gaussian (radius :func:`_smooth_radius`) over sqrt(255): the coverage
+    image holds 0..255, the smoothed one 0..1."""
+    r = _smooth_radius({"smooth": sigma})
+    k = cv2.getGaussianKernel(2 * r + 1, sigma, cv2.CV_32F) / np.float32(np.sqrt(255.0))
+    k.setflags(write=False)
+    return k
+
+
 def _smooth_radius(p: dict) -> int:
     """Radius of the smoothing kernel (1.5 sigma: the weights beyond are below 1/50 of the centre's)."""
     return max(int(np.ceil(1.5 * p["smooth"])), 1)
@@ -384,8 +413,8 @@ def _masks(images: np.ndarray, backgrounds: list[Background], p: dict, cache: di
     t2 = np.append(np.floor(np.float32(t) * np.float32(t)), np.inf).astype(np.float32)
     half = np.zeros(st.shape + (3,), np.uint8)
     for c, (r0, r1, c0, c1), t0 in zip(st.cams, st.boxes, st.top):
-        half[t0: t0 + r1 - r0, st.gap: st.gap + c1 - c0] = cv2.resize(
-            images[c, 2 * r0: 2 * r1, 2 * c0: 2 * c1], (c1 - c0, r1 - r0), interpolation=cv2.INTER_NEAREST)
+        cv2.resize(images[c, 2 * r0: 2 * r1, 2 * c0: 2 * c1], (c1 - c0, r1 - r0),
+                   dst=half[t0: t0 + r1 - r0, st.gap: st.gap + c1 - c0], interpolation=cv2.INTER_NEAREST)
     ycc = to_ycc(half)
     bgc = _paste(st, tab["half"], _NEUTRAL)
     d2 = _chroma_d2(ycc, bgc)
@@ -402,18 +431,20 @@ def _masks(images: np.ndarray, backgrounds: list[Background], p: dict, cache: di
     gap = None
     if len(rr):
         g = (st.row_cam[rr] * hh + st.row_img[rr]) * hw + cc + st.col_off[rr]
-        px, bgp = ycc[rr, cc], np.take(tab["packed_h"], g, axis=0)
+        hidx = rr * st.shape[1] + cc
+        px = np.take(ycc.reshape(-1).view(_V3), hidx).view(np.uint8).reshape(-1, 3)
+        bgp = np.take(tab["packed_h"], g, axis=0)
         sh = _shadow(px, bgp, p)
-        m[rr[sh], cc[sh]] = False
+        m.reshape(-1)[hidx[sh]] = False
         if p["refine"] and p["gap_chroma"] > 0:
             # not shadows but with the backdrop's luma and a weak chroma difference: maybe a narrow
             # gap (between the legs), which 4:2:0 gives the chroma of both sides; these and their
             # neighbours are re-decided with the outline
             k = ~sh & (px[:, 0] > (1.0 - p["gap_luma"]) * bgp[:, 6])
-            k &= d2[rr, cc] < np.float32(p["gap_chroma"] ** 2) * t2[st.row_cam[rr]]
+            k &= np.take(d2.reshape(-1), hidx) < np.float32(p["gap_chroma"] ** 2) * t2[st.row_cam[rr]]
             if k.any():
                 gap = np.zeros(st.shape, np.uint8)
-                gap[rr[k], cc[k]] = 1
+                gap.reshape(-1)[hidx[k]] = 1
     m8 = clean_mask(m.view(np.uint8), -(-p["min_area"] // 4), -(-p["hole_area"] // 4)).view(np.uint8)
     full = cv2.resize(m8, (2 * m8.shape[1], 2 * m8.shape[0]), interpolation=cv2.INTER_NEAREST)
     if p["refine"]:
@@ -433,29 +464,28 @@ def _masks(images: np.ndarray, backgrounds: list[Background], p: dict, cache: di
     return out
 
 
-def _between(m8: np.ndarray, inside: np.ndarray, extra: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Full-resolution rows and columns of the pixels near the outline of the half-resolution mask
-    ``m8``: the 2x2 blocks of the samples with a 4-neighbour that differs (or nonzero in ``extra``,
-    uint8), and the pixels inside 2x2 sample blocks that disagree; only those whose sample is
-    nonzero in ``inside`` (uint8)."""
-    dh = cv2.bitwise_xor(m8[:, :-1], m8[:, 1:])  # between (i, j) and (i, j+1)
-    dv = cv2.bitwise_xor(m8[:-1], m8[1:])  # between (i, j) and (i+1, j)
-    dd = np.zeros_like(m8)
-    dd[:-1, :-1] = dh[:-1] | dh[1:] | dv[:, :-1] | dv[:, 1:]  # inside the 2x2 block at (i, j)
-    ds = np.zeros_like(m8)
-    ds[:, :-1] |= dh
-    ds[:, 1:] |= dh
-    ds[:-1] |= dv
-    ds[1:] |= dv
+def _between(m8: np.ndarray, inside: np.ndarray, extra: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+    """The outline's samples of the half-resolution mask ``m8``: rows and columns (int64) of first
+    the ``nb`` samples with a 4-neighbour that differs (or nonzero in ``extra``, uint8), whose 2x2
+    blocks of full-resolution pixels are re-decided, then the other samples whose 2x2 block of
+    samples (the sample, its right, lower and lower-right neighbours) disagrees, whose pixel between
+    them (lower right) is; only samples nonzero in ``inside`` (uint8); each part in raster order."""
+    ds = cv2.morphologyEx(m8, cv2.MORPH_GRADIENT, _CROSS)  # (the border: neutral)
     if extra is not None:
-        ds |= extra
-    ds &= inside
-    dd &= inside
-    r, c = _nonzero_rc(ds)
-    R = ((2 * r)[:, None] + np.array([0, 0, 1, 1])).reshape(-1)
-    C = ((2 * c)[:, None] + np.array([0, 1, 0, 1])).reshape(-1)
-    r2, c2 = _nonzero_rc(cv2.subtract(dd, ds))  # (blocks not already taken)
-    return np.concatenate([R, 2 * r2 + 1]), np.concatenate([C, 2 * c2 + 1])
+        cv2.bitwise_or(ds, extra, dst=ds)
+    cv2.bitwise_and(ds, inside, dst=ds)
+    # a sample without a 4-neighbour that differs, in a block that disagrees: its lower-right
+    # neighbour differs (the last row and column: never, they are outside the regions)
+    dd = np.zeros_like(m8)
+    cv2.bitwise_xor(m8[:-1, :-1], m8[1:, 1:], dst=dd[:-1, :-1])
+    cv2.bitwise_and(dd, inside, dst=dd)
+    pts = [cv2.findNonZero(a) for a in (ds, cv2.subtract(dd, ds))]
+    nb = 0 if pts[0] is None else len(pts[0])
+    pts = [x.reshape(-1, 2) for x in pts if x is not None]
+    if not pts:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), 0
+    pts = np.concatenate(pts).T.astype(np.int64, order="C")
+    return pts[1], pts[0], nb
 
 
 def _partner_luma(c0: np.ndarray, c1: np.ndarray, c2: np.ndarray, yp: np.ndarray, ybe: np.ndarray,
@@ -466,11 +496,21 @@ def _partner_luma(c0: np.ndarray, c1: np.ndarray, c2: np.ndarray, yp: np.ndarray
     go to the first). Selections by arithmetic: ``np.where`` on unpredictable masks is slow."""
     dp, ac = yp - ybe, np.clip(a_c, -0.5, 1.5)
     off = np.float32(1e-3) - ybe  # (a candidate equal to the backdrop: a large coverage, not a division by 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        e0, e1, e2 = (np.abs(np.clip(dp / (c + off), -0.5, 1.5) - ac) for c in (c0, c1, c2))
-    b1 = e1 < e0
-    best = c0 + b1 * (c1 - c0)
-    return best + (e2 < np.minimum(e0, e1)) * (c2 - best)
+    e = []
+    for c in (c0, c1, c2):  # |clip(dp / (c + off), -0.5, 1.5) - ac|, in place
+        t = c + off
+        with np.errstate(divide="ignore", invalid="ignore"):
+            np.divide(dp, t, out=t)
+        np.clip(t, -0.5, 1.5, out=t)
+        t -= ac
+        e.append(np.abs(t, out=t))
+    e0, e1, e2 = e
+    d = c1 - c0
+    d *= e1 < e0
+    best = d.__iadd__(c0)  # c0 + (e1 < e0) * (c1 - c0)
+    d = c2 - best
+    d *= e2 < np.minimum(e0, e1, out=e0)
+    return d.__iadd__(best)
 
 
 def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, bgY: np.ndarray,
@@ -479,66 +519,134 @@ def _refine(full: np.ndarray, m8: np.ndarray, ycc: np.ndarray, Y8: np.ndarray, b
     half-resolution mask ``m8`` (:func:`_between`) from their estimated coverage (module
     docstring): the foreground from the inner samples of ``m8`` in a ``window`` of samples and the
     full-resolution luma around the pixel, the backdrop's shadow / exposure factor from the samples
-    beyond the outline's neighbours."""
-    R, Cc = _between(m8, st.inside, extra)  # (not the gaps: a region may touch its image's edge)
-    if not len(R):
+    beyond the outline's neighbours.
+
+    The window sums are gathered once per sample (a block's four pixels share them); the pixels are
+    read and written by pairs (a block's upper and lower two, :func:`_get`; the result does not
+    depend on the order)."""
+    rs, cs, nb = _between(m8, st.inside, extra)  # (not the gaps: a region may touch its image's edge)
+    if not len(rs):
         return
     w = p["window"]
-    hr = R // 2
-    hidx = hr * m8.shape[1] + Cc // 2
+    hw, Wf = m8.shape[1], full.shape[1]
+    H, W = images.shape[1:3]
     sbg = cv2.bitwise_and(1 - cv2.dilate(m8, _square(1)), st.inside)
     # the foreground samples weighted 1, those whose 8 neighbours are foreground too (unmixed) 10
     wt = cv2.scaleAdd(cv2.erode(m8, _square(1), borderType=cv2.BORDER_CONSTANT, borderValue=0), 9.0, m8)
-    wyc = cv2.multiply(ycc, cv2.merge([wt, wt, wt]), dtype=cv2.CV_16U)
-    # one box filter (exact integer window sums: w^2 * 2550 < 2^16 for w <= 5) at the samples hidx:
-    # the weighted foreground samples' Y, Cr, Cb sums and weight, the backdrop samples' sums of luma
-    # and of background luma
-    u16 = [a.astype(np.uint16) for a in (wt, Y8 * sbg, bgY * sbg)]
-    F = cv2.boxFilter(cv2.merge([wyc] + u16), cv2.CV_16U if w <= 5 else cv2.CV_32F, (w, w), normalize=False,
-                      borderType=cv2.BORDER_CONSTANT)
-    F = np.take(F.reshape(-1, 6), hidx, axis=0).astype(np.float32)
-    ok = F[:, 3] > 0.5
-    inv = 1.0 / np.maximum(F[:, 3], 1.0)
-    # the backdrop here: the background times the shadow / exposure factor of the sure backdrop nearby
-    s = np.clip((F[:, 4] + 0.5) / (F[:, 5] + 0.5), 0.3, 1.3)  # (1 without backdrop samples)
-    H, W = images.shape[1:3]
+    # window sums (exact integers: w^2 * 2550 < 2^16 for w <= 5) at the samples: the weighted
+    # foreground samples' Y, Cr, Cb sums, their weight, the backdrop samples' sums of luma and of
+    # background luma
+    depth = cv2.CV_16U if w <= 5 else cv2.CV_32F
+    box = lambda a: cv2.boxFilter(a, depth, (w, w), normalize=False, borderType=cv2.BORDER_CONSTANT)  # noqa: E731
+    hidx = rs * hw + cs
+    fg = box(cv2.multiply(ycc, cv2.merge([wt, wt, wt]), dtype=cv2.CV_16U)).reshape(-1, 3)
+    back = box(cv2.merge([wt, cv2.multiply(Y8, sbg), cv2.multiply(bgY, sbg)])).reshape(-1, 3)
+    F = np.concatenate([np.take(fg, hidx, axis=0), np.take(back, hidx, axis=0)], axis=1)
+    F = np.ascontiguousarray(F.astype(np.float32).T)
+    # per sample: the weight's presence, the foreground's mean and the backdrop's shadow / exposure factor
+    ok = F[3] > 0.5
+    inv = 1.0 / np.maximum(F[3], 1.0)
+    s = np.clip((F[4] + 0.5) / (F[5] + 0.5), 0.3, 1.3)  # (1 without backdrop samples)
+    crf, cbf, mean = F[1] * inv - 128.0, F[2] * inv - 128.0, F[0] * inv
+
+    def per_pixel(x: np.ndarray) -> np.ndarray:  # the samples' values at their pixels (order: _put)
+        xb = np.repeat(x[:nb], 2)
+        return np.concatenate([xb, xb, x[nb:]])
+
+    # the pixels: in the images, in the full-resolution stack (pairs: first pixel // 2)
     row0 = (st.row_cam * H + 2 * st.row_img) * W + 2 * st.col_off  # (a stack row's first pixel in the images)
-    g = np.take(row0, hr) + (R % 2) * W + Cc
-    px = to_ycc(np.take(images.reshape(-1, 3), g, axis=0)[None]).reshape(-1, 3).astype(np.float32)  # (one row)
-    bgp = np.take(tab["ycc"], g, axis=0).astype(np.float32)
-    crf, cbf = F[:, 1] * inv - 128.0, F[:, 2] * inv - 128.0
-    yp, crp, cbp = px[:, 0], px[:, 1] - 128.0, px[:, 2] - 128.0
-    ybe, bre, bbe = s * bgp[:, 0], s * (bgp[:, 1] - 128.0), s * (bgp[:, 2] - 128.0)
+    gs = np.take(row0, rs) + 2 * cs
+    fs = 2 * rs * Wf + 2 * cs
+    fb = fs[:nb] // 2
+    fidx = (fb, fb + Wf // 2, fs[nb:] + (Wf + 1))
+    gb, gd = gs[:nb], gs[nb:] + (W + 1)
+    if W % 2 == 0:
+        gidx = (gb // 2, (gb + W) // 2, gd)
+        rgb, bg4 = _get(images.reshape(-1).view(_V3), gidx), _get(tab["ycc4"], gidx)
+    else:  # (a pixel pair is not one item of the images)
+        pair = lambda g0: np.stack([g0, g0 + 1], axis=1).reshape(-1)  # noqa: E731
+        g = np.concatenate([pair(gb), pair(gb + W), gd])
+        rgb, bg4 = np.take(images.reshape(-1).view(_V3), g), np.take(tab["ycc4"], g)
+    px = cv2.split(to_ycc(rgb.view(np.uint8).reshape(1, -1, 3)))
+    bgp = cv2.split(bg4.view(np.uint8).reshape(1, -1, 4))
+    yp, crp, cbp = (a.reshape(-1).astype(np.float32) for a in px)
+    crp -= 128.0
+    cbp -= 128.0
+    s, crf, cbf, mean = (per_pixel(a) for a in (s, crf, cbf, mean))
+    bgy, bgr, bgb = (a.reshape(-1).view(t).astype(np.float32) for a, t in zip(bgp[:3], (np.uint8, np.int8, np.int8)))
+    ybe, bre, bbe = s * bgy, s * bgr, s * bgb
     ecr, ecb = crf - bre, cbf - bbe
     n2 = np.maximum(ecr * ecr + ecb * ecb, 1e-3)
     a_c = ((crp - bre) * ecr + (cbp - bbe) * ecb) / n2
     # the luma partner: the window's mean, or the darkest or brightest of the pixels around (3x3, of
     # those re-decided here: the outline's two sides) (stripes, checks, hair: the window's mean is
-    # not the colour the outline mixes with)
-    fidx = R * full.shape[1] + Cc
-    y8 = px[:, 0].astype(np.uint8)
-    band = np.zeros(full.size, np.uint8)
-    band[fidx] = y8
-    hi = np.take(cv2.dilate(band.reshape(full.shape), _square(1)).reshape(-1), fidx).astype(np.float32)
-    band[...] = 255
-    band[fidx] = y8
-    lo = np.take(cv2.erode(band.reshape(full.shape), _square(1)).reshape(-1), fidx).astype(np.float32)
-    dy = _partner_luma(F[:, 0] * inv, lo, hi, yp, ybe, a_c) + (np.float32(1e-3) - ybe)
+    # not the colour the outline mixes with); both by one dilation: the luma in one byte, 255 - luma
+    # in the other, 0 elsewhere
+    y16 = px[0].reshape(-1).astype(np.uint16)
+    band = np.zeros(full.shape + (2,), np.uint8)
+    _put(band.reshape(-1).view(np.uint16), fidx, y16 | ((255 - y16) << 8))  # (little-endian: the luma first)
+    hl = _get(cv2.dilate(band, _square(1)).reshape(-1).view(np.uint16), fidx)
+    hi = (hl & 255).astype(np.float32)
+    lo = (255 - (hl >> 8)).astype(np.float32)
+    dy = _partner_luma(mean, lo, hi, yp, ybe, a_c) + (np.float32(1e-3) - ybe)
     a_y = (yp - ybe) / dy
     # each estimate weighted by its inverse variance: noise over contrast, plus the luma partner's
     # error and the chroma's blur (4:2:0: the chroma of an outline pixel is its neighbours' too)
     w_y = 1.0 / (p["luma_noise"] ** 2 / (dy * dy) + p["luma_bias"] ** 2)
     w_c = 1.0 / (p["chroma_noise"] ** 2 / n2 + p["chroma_blur"] ** 2)
     alpha = (w_y * a_y + w_c * a_c) / (w_y + w_c)
-    fidx = fidx[ok]
-    alpha = alpha[ok]
+    if p["shadow_step"] > 0:
+        # the floor's shadow (contact shadows under the feet, darker than the backdrop nearby): a
+        # pixel whose chroma is the backdrop's scaled by its own shade factor, that factor within the
+        # shadow range, no pixel around lighter by more than shadow_step and not darker than the
+        # backdrop nearby by more than shadow_depth. A mixed outline pixel of a dark object fails the
+        # first (4:2:0: the chroma is its neighbours' too), or has a lighter backdrop pixel next to it
+        inv_bg = 1.0 / np.maximum(bgy, 1.0)
+        shade = yp * inv_bg  # (the lightest pixel around: its luma over this pixel's background luma)
+        sh = (shade > p["shadow_min"]) & (shade < p["shadow_max"]) & (shade >= s - np.float32(p["shadow_depth"]))
+        sh &= shade >= hi * inv_bg - np.float32(p["shadow_step"])
+        er, eb = crp - shade * bgr, cbp - shade * bgb
+        er *= er
+        eb *= eb
+        er += eb
+        sh &= er < np.float32(p["shadow_tolerance"] ** 2)
+        sh &= a_c < 0.5  # (not where the chroma says mostly foreground: a dark object's outline in a deep shadow)
+        alpha[sh] = 0.0
+    if not ok.all():  # (without foreground samples in the window: left as they are)
+        alpha = alpha[per_pixel(ok)]
+        fidx = (fidx[0][ok[:nb]], fidx[1][ok[:nb]], fidx[2][ok[nb:]])
+    f8 = full.reshape(-1)
     if p["smooth"] > 0:  # the coverage image (0..255) smoothed by a Gaussian (the gaps wider than its reach)
         a = full * np.uint8(255)
-        a.reshape(-1)[fidx] = np.clip(alpha * 255.0 + 0.5, 0, 255).astype(np.uint8)
-        r = _smooth_radius(p)
-        k = cv2.getGaussianKernel(2 * r + 1, p["smooth"], cv2.CV_32F) / np.float32(np.sqrt(255.0))
-        alpha = np.take(cv2.sepFilter2D(a, cv2.CV_32F, k, k, borderType=cv2.BORDER_CONSTANT).reshape(-1), fidx)
-    full.reshape(-1)[fidx] = alpha > p["coverage"]
+        _put(a.reshape(-1), fidx, np.clip(alpha * 255.0 + 0.5, 0, 255).astype(np.uint8))
+        k = _smoothing_kernel(p["smooth"])
+        alpha = _get(cv2.sepFilter2D(a, cv2.CV_32F, k, k, borderType=cv2.BORDER_CONSTANT).reshape(-1), fidx)
+    _put(f8, fidx, (alpha > p["coverage"]).view(np.uint8))
+
+
+_PAIRS = {1: np.uint16, 2: np.uint32, 4: np.uint64, 3: np.dtype("V6")}
+
+
+def _pairs(flat: np.ndarray) -> np.ndarray:
+    """A flat per-pixel array seen as pixel pairs (items of twice the size)."""
+    return flat.view(_PAIRS[flat.dtype.itemsize])
+
+
+def _get(flat: np.ndarray, idx: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    """The items of a flat per-pixel array at the outline's pixels ``idx``: the pairs (the upper and
+    the lower pixels of the blocks, each pair as the index of its first pixel // 2) and the single
+    pixels; in the order: upper pairs, lower pairs (each pair's two pixels in a row), singles."""
+    pairs = _pairs(flat)
+    return np.concatenate([np.take(pairs, idx[0]).view(flat.dtype), np.take(pairs, idx[1]).view(flat.dtype),
+                           np.take(flat, idx[2])])
+
+
+def _put(flat: np.ndarray, idx: tuple[np.ndarray, np.ndarray, np.ndarray], values: np.ndarray) -> None:
+    """Write ``values`` (of the flat array's type, in :func:`_get`'s order) at the pixels ``idx``."""
+    pairs, n = _pairs(flat), 2 * len(idx[0])
+    pairs[idx[0]] = values[:n].view(pairs.dtype)
+    pairs[idx[1]] = values[n: 2 * n].view(pairs.dtype)
+    flat[idx[2]] = values[2 * n:]
 
 
 def chroma_mask(image: np.ndarray, background: Background, coarse: np.ndarray | None = None,
@@ -578,7 +686,7 @@ def check_params(params: dict[str, Any]) -> dict[str, Any]:
     p = {**DEFAULTS, **params}
     for k in ("noise_factor", "min_threshold", "max_threshold", "shadow_min", "shadow_max", "shadow_tolerance",
               "luma_margin", "luma_noise", "luma_bias", "chroma_noise", "chroma_blur", "smooth", "coverage",
-              "gap_chroma", "gap_luma"):
+              "gap_chroma", "gap_luma", "shadow_step", "shadow_depth"):
         v = p[k]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1000:
             raise GraphError(f"silhouette.chroma: {k} must be a non-negative number, got {v!r}")
@@ -614,7 +722,7 @@ class ChromaSilhouette(FrameStage):
 
     name = "silhouette.chroma"
     inputs = ("frames/image",)
-    version = "3"  # 3: outline coverage from the luma partner chosen per pixel (outputs differ from 2)
+    version = "4"  # 4: the floor's shadows on the outline left out (outputs differ from 3)
 
     def __init__(self, **params: Any) -> None:
         super().__init__(**check_params(params))
