@@ -434,3 +434,29 @@ def test_unreachable_voxels_take_the_nearest_label():
         assert (got[q] == near[0] and np.all(near == near[0])) if decided[q] else len(set(near)) > 1
     full = lb.keep_largest(box, np.where(left, 0, lab).astype(np.uint8))
     assert np.all(full > 0)
+
+
+def test_plain_labels_take_arm_containment_from_the_cores(tracked3):
+    """An arm whose frame-0 labelling section is deeper than its core (the hand, sleeve folds)
+    no longer takes the chest's voxels beyond its core when it lies on the chest."""
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import label_key as lk
+    from dancestream.stages import labelling as lb
+
+    _, _, model, last = tracked3
+    m = BodyModel.from_store(model)
+    sec = m.section.copy()
+    sec[lk.ARMS, 5] = 2.0 * m.core[lk.ARMS, 5]  # as the synthetic plain takes' arms: depth radius twice the core's
+    ls = lk.label_sections(sec, m.core, 0.9, 1.2)
+    assert np.allclose(ls[lk.ARMS, 4:6], 0.9 * m.core[lk.ARMS, 4:6]) and np.allclose(ls[[0, 1, 6], 4:6], 1.2 * sec[[0, 1, 6], 4:6])
+    assert np.array_equal(np.delete(ls, [4, 5], axis=1), np.delete(sec, [4, 5], axis=1))
+    W, o = m.frames(last["pose/joint_angle"], last["pose/joint_position"][0])
+    i = 3  # R-ForeArm: points along its bone, offset on its local z beyond its core but inside the inflated section
+    x = np.linspace(0.3, 0.7, 5) * m.bone_length[i]
+    pts = o[i] + (np.stack([x, np.full(5, sec[i, 2]), np.full(5, sec[i, 3] + 1.4 * m.core[i, 5])], 1)) @ W[i].T
+    # a trunk 12 cm behind them along the same axis: inside its section, farther from its bone
+    W2, o2 = W.copy(), o.copy()
+    W2[1], o2[1] = W[i], o[i] + W[i] @ np.array([0.0, sec[i, 2], sec[i, 3] + 1.4 * m.core[i, 5] + 0.12])
+    assert sec[1, 5] > 0.12 and sec[1, 0] <= 0.3 * m.bone_length[i] and sec[1, 1] >= 0.7 * m.bone_length[i]
+    assert np.all(lb.key_labels(pts, W2, o2, sec) == i + 1)  # the inflated section claims the chest
+    assert np.all(lb.key_labels(pts, W2, o2, ls) == 2)  # the core's containment leaves it to the Body

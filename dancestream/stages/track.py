@@ -40,6 +40,7 @@ from dancestream.stages import hand_check as hc
 from dancestream.stages import hull_terms as ht
 from dancestream.stages import reseed as rs
 from dancestream.stages import init as ini
+from dancestream.stages import label_key as lk
 from dancestream.stages import labelling as lb
 from dancestream.stages import skin as sk
 from dancestream.stages import torso_yaw as ty
@@ -98,6 +99,7 @@ class TrackerStatic:
     hand_trust: float = HAND_TRUST  # with hand_check: hands this near the predicted ones are kept unchecked (m)
     hand_refit: int = 0  # iterations of the fit with the kept hands from the fit without them (0: the whole fit from the prediction)
     yaw_start: float = 0.0  # share of the measured torso heading's error the prediction is turned by (fit.yaw_weight > 0)
+    label_radii: tuple = lk.LABEL_RADII  # (arm core, other section) radius scales of the final labels' containment (plain clothes); (): off
 
 
 #: Loose-clothes mode (see ``EllipsoidTracker``): section/core width ratio, fit overrides, torso velocity.
@@ -284,6 +286,10 @@ class EllipsoidTracker(FoldStage):
         got worse, 59.6 -> 50.2 % labels, 20.6 -> 26.4 cm, so off by default), and limbs are
         re-seeded only on what the cloth cannot fake: a hand or a foot seen away from the
         model's, or a centre line outside the hull. Use it with ``skin_model=True`` (the face).
+    label_radii : (arm, other)
+        Final labels of plain clothes (not loose): the arms' containment from their cores times
+        ``arm``, the other parts' sections times ``other`` (:func:`~dancestream.stages.label_key.label_sections`;
+        default (0.9, 1.2)); () keeps the frame-0 labelling sections.
     yaw_start : float
         Share of the measured shoulder heading's disagreement by which the prediction is turned
         before the fit (when ``fit.yaw_weight`` > 0; default 0: turning it fully, 1.0, lost the
@@ -292,7 +298,7 @@ class EllipsoidTracker(FoldStage):
 
     name = "track.ellipsoids"
     inputs = ("hull/occupancy", "colour/rgb", "colour/surface")
-    version = "3"  # 2: limb re-seed trigger 0.5, loose-clothes mode; 3: hand anchors gated and checked
+    version = "4"  # 2: limb re-seed trigger 0.5, loose-clothes mode; 3: hand anchors gated and checked; 4: plain labels from arm cores (label_key)
 
     def outputs(self, ctx: Context) -> dict[str, Var]:
         lab = dict(label_attrs())
@@ -344,6 +350,7 @@ class EllipsoidTracker(FoldStage):
             hand_trust=float(g("hand_trust", HAND_TRUST)),
             hand_gate=tuple(float(v) for v in g("hand_gate", HAND_GATE)),
             yaw_start=float(g("yaw_start", 0.0)),
+            label_radii=tuple(float(v) for v in g("label_radii", lk.LABEL_RADII)),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -534,7 +541,8 @@ class EllipsoidTracker(FoldStage):
         if whole:
             vel["pose/root_velocity"][:] = 0.0
         W, o = m.frames(ang, root)
-        final = lb.key_labels_blocked(pts, inv, cpts, W, o, m.section, n_cand=2)
+        sec = lk.label_sections(m.section, m.core, *static.label_radii) if static.label_radii and not loose else m.section
+        final = lb.key_labels_blocked(pts, inv, cpts, W, o, sec, n_cand=2)
         final = lb.keep_largest(box, final)
         return {
             "labels/provisional": _dense(grid, idx, (prov_c[inv] + 1).astype(np.uint8)),
