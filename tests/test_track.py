@@ -95,15 +95,18 @@ def test_published_variant_runs_and_labels(phantom_take):
     assert label_scores(lab, truth[3], occ)["accuracy"] > 0.7
 
 
-@pytest.mark.parametrize("skin_model", [False, True])
-def test_static_outputs_match_model(phantom_take, skin_model):
+@pytest.mark.parametrize("skin_model,loose_skin", [(False, False), (True, False), (False, True)])
+def test_static_outputs_match_model(phantom_take, skin_model, loose_skin):
     g, mot, frames, _ = phantom_take
     ctx = _context(g, mot[0], N_FRAMES)
-    st = EllipsoidTracker(skin_model=skin_model)
+    st = EllipsoidTracker(skin_model=skin_model, loose_skin=loose_skin)
     static = st.setup(ctx)
     model, out0 = st.init(static, frames[0])
     decl = st.static_outputs(ctx)
-    assert ("model/skin_model" in decl) == skin_model
+    assert ("model/skin_model" in decl) == (skin_model or loose_skin)
+    if not skin_model and loose_skin:  # the phantom wears no loose clothes: no skin model learned
+        assert np.all(np.isnan(model["model/skin_model"]))
+        del model["model/skin_model"], decl["model/skin_model"]
     out1 = st.step(static, model, out0, frames[1])  # the stored skin model (if any) is used
     assert np.linalg.norm(out1["pose/joint_position"] - mot[1], axis=1).max() < 0.1
     assert set(model) == set(decl)
@@ -434,3 +437,70 @@ def test_unreachable_voxels_take_the_nearest_label():
         assert (got[q] == near[0] and np.all(near == near[0])) if decided[q] else len(set(near)) > 1
     full = lb.keep_largest(box, np.where(left, 0, lab).astype(np.uint8))
     assert np.all(full > 0)
+
+
+def test_feet_joined_by_a_hem_are_found_below_it():
+    """Two feet on the floor joined by cloth at the slab's top: one blob for feet_observed, two
+    for bare_ends.feet_at_levels, each within 2 cm of its foot's slab centroid and matched to
+    the right shin."""
+    from types import SimpleNamespace
+
+    from dancestream.stages import bare_ends as be
+    from dancestream.stages import init as ini
+
+    g = Grid()
+    ii, jj, kk = np.meshgrid(np.arange(200), np.arange(200), np.arange(16), indexing="ij")
+    cen = g.centres(np.stack([ii.ravel(), jj.ravel(), kk.ravel()], axis=1))
+    feet = [(np.abs(cen[:, 0] - 0.05) < 0.06) & (np.abs(cen[:, 1] - y) < 0.05) for y in (-0.12, 0.10)]
+    hem = (np.abs(cen[:, 0] - 0.05) < 0.06) & (np.abs(cen[:, 1]) < 0.15) & (cen[:, 2] > 0.11)
+    body = (feet[0] | feet[1] | hem) & (cen[:, 2] < 0.15)
+    idx = np.stack([ii.ravel(), jj.ravel(), kk.ravel()], axis=1)[body]
+    pts = g.centres(idx)
+    true = [cen[f & (cen[:, 2] < 0.155)].mean(axis=0) for f in feet]
+    P = 11
+    slab = np.full(P, np.nan)
+    slab[[8, 10]] = 0.155
+    anchor = np.full((P, 3), np.nan)
+    anchor[8], anchor[10] = true[1] + [0.03, 0.02, 0.0], true[0] + [-0.02, 0.03, 0.0]  # predicted: R-Shin on the +y foot
+    m = SimpleNamespace(slab_top=slab, foot_anchor=anchor)
+    W, o = np.repeat(np.eye(3)[None], P, axis=0), np.zeros((P, 3))
+    assert ini.feet_observed(pts, idx, m, W, o) is None
+    got = be.feet_at_levels(pts, idx, m, W, o)
+    assert got is not None and np.isnan(got[[0, 1, 7, 9]]).all()
+    assert np.linalg.norm(got[8] - true[1]) < 0.02 and np.linalg.norm(got[10] - true[0]) < 0.02
+    assert np.isnan(be.feet_at_levels(pts, idx, m, W, o + [0.3, 0, 0], gate=0.15)).all()  # gated
+
+
+def test_face_at_the_hull_top_reseeds_a_body_lost_in_it(phantom_take, tracked3, coarse3):
+    """A pose slid down 30 cm and turned a quarter turn (its head in the torso's hull, as a lost
+    pose sits in a robe): the face seen under the hull's top contradicts it, and the re-seed
+    from the face brings every joint back within 6 cm; the true pose is not contradicted."""
+    from dataclasses import replace
+
+    from dancestream.model import kinematics as kin
+    from dancestream.stages import fitting as ft
+    from dancestream.stages import head_first as hf
+    from dancestream.stages import hull_terms as ht
+    from dancestream.stages import labelling as lb
+
+    g, mot, frames, _ = phantom_take
+    _, static, _, _ = tracked3
+    m, cpts, cw = coarse3
+    m = replace(m, skin_offset=m.skin_offset.copy())
+    m.skin_offset[0] = [0.12, 0.09, 0.0]  # a face on the front of the head (head frame: x down the bone)
+    W, o = kin.frames_from_joints(mot[3])
+    ang, _ = kin.pose_from_frames(W, o)
+    root = mot[3][0].copy()
+    face = hf.face_position(m, *m.frames(ang, root))
+    top = hf.hull_top(cpts, cw)
+    assert top is not None and np.linalg.norm(top[:2] - root[:2]) < 0.05
+    lost = ang.copy()
+    lost[0] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(np.array([0.0, 0.0, np.pi / 2])) @ kin.rotvec_to_matrix(ang[0]))
+    lroot = root - [0.0, 0.0, 0.3]
+    assert hf.face_contradicts(m, *m.frames(lost, lroot), face) and not hf.face_contradicts(m, *m.frames(ang, root), face)
+    idx = lb.occupied_voxels(frames[3]["hull/occupancy"])
+    hull = ht.HullLookup.build(idx, g, cpts)
+    part, dist, _ = ft.assign(cpts, *m.frames(lost, lroot), m)
+    a2, r2, _, done = hf.reseed_from_face(m, cpts, cw, lost, lroot, {"assign": part, "dist": dist}, face, top, static.fit, hull=hull)
+    assert done
+    assert np.linalg.norm(m.joints(a2, r2) - mot[3], axis=1).max() < 0.06

@@ -35,8 +35,10 @@ from dancestream.model import kinematics as kin
 from dancestream.model import shape as shp
 from dancestream.model.body import ANCHOR_PART, ANCHORS, BodyModel, model_from_labels
 from dancestream.model.skeleton import JOINTS, PARTS, label_attrs
+from dancestream.stages import bare_ends as be
 from dancestream.stages import fitting as ft
 from dancestream.stages import hand_check as hc
+from dancestream.stages import head_first as hf
 from dancestream.stages import hull_terms as ht
 from dancestream.stages import reseed as rs
 from dancestream.stages import init as ini
@@ -98,6 +100,9 @@ class TrackerStatic:
     hand_trust: float = HAND_TRUST  # with hand_check: hands this near the predicted ones are kept unchecked (m)
     hand_refit: int = 0  # iterations of the fit with the kept hands from the fit without them (0: the whole fit from the prediction)
     yaw_start: float = 0.0  # share of the measured torso heading's error the prediction is turned by (fit.yaw_weight > 0)
+    loose_feet: bool = True  # loose clothes: the feet searched below lower slabs too (bare_ends.feet_at_levels)
+    loose_skin: bool = True  # loose clothes: learn the take's skin model at frame 0 even without skin_model
+    face_reseed: float = 0.8  # loose clothes: re-seed the body from the face at the hull's top when the pose's face is elsewhere, kept at this share of the pose's score (0: off)
 
 
 #: Loose-clothes mode (see ``EllipsoidTracker``): section/core width ratio, fit overrides, torso velocity.
@@ -114,9 +119,10 @@ def _joint_anchors(joints: np.ndarray) -> np.ndarray:
     return np.array([(j["head_top"] + j["neck"]) / 2, j["r_wrist"], j["l_wrist"]])
 
 
-def _learn_skin(static: "TrackerStatic", inputs: dict[str, np.ndarray], idx: np.ndarray, joints: np.ndarray) -> "sk.SkinModel | None":
-    """The take's skin model from frame 0, or None (switched off, or no skin found)."""
-    if not (static.skin_model and static.recover):
+def _learn_skin(static: "TrackerStatic", inputs: dict[str, np.ndarray], idx: np.ndarray, joints: np.ndarray, loose: bool = False) -> "sk.SkinModel | None":
+    """The take's skin model from frame 0, or None (switched off, or no skin found); ``loose``:
+    the frame-0 model is in loose clothes (then ``static.loose_skin`` switches it on too)."""
+    if not ((static.skin_model or (loose and static.loose_skin)) and static.recover):
         return None
     try:
         return sk.learn_skin_model(inputs["colour/surface"], inputs["colour/rgb"], static.grid, joints, occupied=idx)
@@ -317,7 +323,8 @@ class EllipsoidTracker(FoldStage):
         return out
 
     def _skin_model(self) -> bool:
-        return bool(self.params.get("skin_model", False)) and bool(self.params.get("recover", True))
+        on = bool(self.params.get("skin_model", False)) or (bool(self.params.get("loose_skin", True)) and float(self.params.get("loose_ratio", LOOSE_RATIO)) > 0)
+        return on and bool(self.params.get("recover", True))
 
     def setup(self, ctx: Context) -> TrackerStatic:
         mode = self.params.get("init")
@@ -343,7 +350,8 @@ class EllipsoidTracker(FoldStage):
             hand_check=float(g("hand_check", HAND_CHECK)), hand_refit=int(g("hand_refit", 0)),
             hand_trust=float(g("hand_trust", HAND_TRUST)),
             hand_gate=tuple(float(v) for v in g("hand_gate", HAND_GATE)),
-            yaw_start=float(g("yaw_start", 0.0)),
+            yaw_start=float(g("yaw_start", 0.0)), loose_feet=bool(g("loose_feet", True)), loose_skin=bool(g("loose_skin", True)),
+            face_reseed=float(g("face_reseed", 0.8)),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -358,9 +366,6 @@ class EllipsoidTracker(FoldStage):
 
             joints = auto_joints(idx, pts, regions, grid)
         labels, _ = ini.label_frame0(idx, pts, joints)
-        skm = _learn_skin(static, inputs, idx, joints)
-        if skm is not None:
-            regions = sk.skin_regions(inputs["colour/surface"], inputs["colour/rgb"], grid, occupied=idx, model=skm, near=_joint_anchors(joints))
         model, ang, root = model_from_labels(joints, pts, labels)
         model.core = ini.core_sections(pts, labels, joints)
         model.extra_core, model.extra_axes, model.extra_offset = ini.foot_cores(pts, labels, joints)
@@ -370,6 +375,9 @@ class EllipsoidTracker(FoldStage):
         W, o = model.frames(ang, root)
         part0, dist0, _ = ft.assign(cpts, W, o, model)
         model.core_weight = rs.inlier_weight(part0, dist0, cw, static.fit.cutoff)
+        skm = _learn_skin(static, inputs, idx, joints, loose=static.loose_ratio > 0 and bool(rs.loose_limbs(model, static.loose_ratio)))
+        if skm is not None:
+            regions = sk.skin_regions(inputs["colour/surface"], inputs["colour/rgb"], grid, occupied=idx, model=skm, near=_joint_anchors(joints))
         pick = frame0_anchors(regions, idx, labels, grid, joints)
         skin_pos = np.full((len(ANCHORS), 3), np.nan)
         skin_size = np.zeros(len(ANCHORS))
@@ -395,7 +403,7 @@ class EllipsoidTracker(FoldStage):
             "pose/root_velocity": np.zeros(3),
         }
         stored = model.to_store()
-        if static.skin_model and static.recover:
+        if (static.skin_model or (static.loose_skin and static.loose_ratio > 0)) and static.recover:
             stored["model/skin_model"] = np.full(SKIN_VALUES, np.nan) if skm is None else skm.to_array()
         return stored, out
 
@@ -404,7 +412,7 @@ class EllipsoidTracker(FoldStage):
         m = BodyModel.from_store(model)
         with single_thread():
             if static.recover:
-                return self._step_recover(static, m, prev, inputs, _stored_skin(model) if static.skin_model else None)
+                return self._step_recover(static, m, prev, inputs, _stored_skin(model) if static.skin_model or static.loose_skin else None)
             return self._step_published(static, m, prev, inputs)
 
     def _step_published(self, static: TrackerStatic, m: BodyModel, prev: dict, inputs: dict) -> dict:
@@ -508,7 +516,8 @@ class EllipsoidTracker(FoldStage):
         # articulated fit on block-averaged hull points
         cpts, cw, inv = coarse_with_inverse(idx, pts, static.coarse)
         prov_c, _, _ = ft.assign(cpts, W0, o0, m)
-        feet = ini.feet_observed(pts, idx, m, W0, o0) if static.feet else None
+        find_feet = be.feet_at_levels if loose and static.loose_feet else ini.feet_observed
+        feet = find_feet(pts, idx, m, W0, o0) if static.feet else None
         hull = ht.HullLookup.build(idx, grid, cpts)
         lines = ht.shin_lines(pts, idx, m, W0, o0) if static.feet else None
         kw = dict(feet=feet, hull=hull, lines=lines)
@@ -521,7 +530,15 @@ class EllipsoidTracker(FoldStage):
         if not np.all(np.asarray(prev["pose/reseeded"]) == 1):  # at most every other frame
             ang, root, info, whole = rs.reseed_body(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
                                                     skin=lambda W, o: skin_agreement(m, W, o, regions), seed_angles=ang0, yaw=yaw)
-        seen = ini.feet_observed(pts, idx, m, W0, o0, gate=np.inf) if static.feet and loose else None  # only loose limbs use it
+        if loose and static.face_reseed > 0 and skm is not None and not whole and not np.all(np.asarray(prev["pose/reseeded"]) == 1):
+            # the head is never clothed: a face seen below the hull's top away from the pose's
+            # face tells a lost body (head_first)
+            top = hf.hull_top(cpts, cw)
+            face = None if top is None else hf.face_at_top(inputs["colour/surface"], inputs["colour/rgb"], grid, idx, top, m.skin_size[0], skm)
+            if hf.face_contradicts(m, *m.frames(ang, root), face):
+                ang, root, info, whole = hf.reseed_from_face(m, cpts, cw, ang, root, info, face, top, static.fit, **kw,
+                                                             skin=lambda W, o: skin_agreement(m, W, o, regions), keep=static.face_reseed)
+        seen = find_feet(pts, idx, m, W0, o0, gate=np.inf) if static.feet and loose else None  # only loose limbs use it
         ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
                                                     capped=static.limb_capped, veto=static.anchor_veto,
                                                     unexplained_ratio=static.limb_unexplained, sweep=static.limb_sweep,
