@@ -90,11 +90,10 @@ def _limbs_hanging(model: BodyModel, angles: np.ndarray, root: np.ndarray) -> np
 
 
 def face_seeds(model: BodyModel, angles: np.ndarray, top: np.ndarray, face: np.ndarray,
-               turns: tuple[float, ...] = (0.0, -np.pi / 6, np.pi / 6), keep_pose: bool = True) -> list[tuple[np.ndarray, np.ndarray]]:
+               turns: tuple[float, ...] = (0.0, -np.pi / 6, np.pi / 6)) -> list[tuple[np.ndarray, np.ndarray]]:
     """Whole-body starts ``[(angles, root), ...]``: the head top at ``top``, head and torso
     upright as at frame 0 and turned about the vertical so that the model's face lies toward
-    ``face`` (then by each of ``turns`` more), the limbs as in ``angles`` and hanging; with
-    ``keep_pose`` also the whole pose of ``angles`` (torso bends kept) moved and turned so."""
+    ``face`` (then by each of ``turns`` more), the limbs as in ``angles`` and hanging."""
     R0 = kin.rotvec_to_matrix(model.rest_angle[0])
     base = np.asarray(angles, dtype=np.float64).copy()
     base[0] = model.rest_angle[0]
@@ -111,22 +110,34 @@ def face_seeds(model: BodyModel, angles: np.ndarray, top: np.ndarray, face: np.n
             a = limbs.copy()
             a[0] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(np.array([0.0, 0.0, turn0 + t])) @ R0)
             out.append((a, root.copy()))
-    if keep_pose:  # the pose as it is (torso and limbs), moved and turned onto the face
-        a = np.asarray(angles, dtype=np.float64)
-        W, o = model.frames(a, root)
-        p = face_position(model, W, o)
-        turn1 = _yaw(face - top) - _yaw(p - root)
-        Ra = kin.rotvec_to_matrix(a[0])
-        for t in turns:
-            a2 = a.copy()
-            a2[0] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(np.array([0.0, 0.0, turn1 + t])) @ Ra)
-            out.append((a2, root.copy()))
     return out
+
+
+def torso_turned(model: BodyModel, angles: np.ndarray, root: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The pose with its Body (and everything below it) turned about the vertical at the neck
+    so that its shoulder line lies along the heading measured in the hull's slice at the
+    shoulders (:func:`dancestream.stages.torso_yaw.torso_yaws`; of the axis' two directions the
+    one nearest the pose's line: the face has told front from back); None when the slice
+    measures nothing or the turn is under 10 degrees."""
+    from dancestream.stages import torso_yaw as ty
+
+    W, o = model.frames(angles, root)
+    yaw = ty.nearest_headings(ty.torso_yaws(pts, model, W, o), o)
+    if not np.isfinite(yaw[1]):
+        return None
+    d = float(ty.wrap(yaw[1] - ty.line_yaw(o, 1)))
+    if abs(d) < np.radians(10.0):
+        return None
+    delta = np.zeros((P, 3))
+    delta[1, 2] = d
+    a2, r2 = apply_update(angles, root, W, np.zeros(3), delta)
+    return a2, r2
 
 
 def reseed_from_face(model: BodyModel, pts: np.ndarray, weight: np.ndarray, angles: np.ndarray, root: np.ndarray, info: dict,
                      face: np.ndarray, top: np.ndarray, params, feet: np.ndarray | None = None, hull=None,
-                     lines: np.ndarray | None = None, skin=None, keep: float = 0.8, tol: float = 0.1) -> tuple[np.ndarray, np.ndarray, dict, bool]:
+                     lines: np.ndarray | None = None, skin=None, keep: float = 0.8, tol: float = 0.1,
+                     fine: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, dict, bool]:
     """Re-seed the whole body from :func:`face_seeds`, each fitted (4 iterations, the face as
     its only anchor, the inside term moving whole chains as in
     :func:`~dancestream.stages.reseed.reseed_body`); candidates whose face ends more than
@@ -134,6 +145,8 @@ def reseed_from_face(model: BodyModel, pts: np.ndarray, weight: np.ndarray, angl
     the parts outside the hull, plus ``skin(W, o)`` times a tenth of the frame-0 weight) is
     kept when it scores at least ``keep`` times the current pose's: the current pose, whose
     face is elsewhere, is wrong about the head at least, and the limbs are re-seeded after.
+    With ``fine`` (the frame's hull voxel centres) each seed is also tried with its torso turned onto the shoulder heading
+    measured in the hull (:func:`torso_turned`: the head may look elsewhere than the chest).
     Returns angles, root, info and whether the body was re-seeded."""
     from dataclasses import replace
 
@@ -151,7 +164,10 @@ def reseed_from_face(model: BodyModel, pts: np.ndarray, weight: np.ndarray, angl
     fp = replace(params, n_iter=4, inside_chain=True, inside_weight=params.reseed_inside_weight)
     s0 = score(angles, root, info)
     best = None
-    for a2, r2 in face_seeds(model, angles, top, face):
+    seeds = face_seeds(model, angles, top, face)
+    if fine is not None:
+        seeds += [t for t in (torso_turned(model, a_, r_, fine) for a_, r_ in seeds) if t is not None]
+    for a2, r2 in seeds:
         a2, r2, inf2 = fit_articulated(model, pts, weight, a2, r2, anchors, fp, feet=feet, hull=hull, lines=lines)
         if face_contradicts(model, *model.frames(a2, r2), face, tol):
             continue

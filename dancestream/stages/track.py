@@ -100,8 +100,10 @@ class TrackerStatic:
     hand_trust: float = HAND_TRUST  # with hand_check: hands this near the predicted ones are kept unchecked (m)
     hand_refit: int = 0  # iterations of the fit with the kept hands from the fit without them (0: the whole fit from the prediction)
     yaw_start: float = 0.0  # share of the measured torso heading's error the prediction is turned by (fit.yaw_weight > 0)
-    loose_feet: bool = True  # loose clothes: the feet searched below lower slabs too (bare_ends.feet_at_levels)
+    loose_feet: bool = False  # loose clothes: the feet searched below lower slabs too (bare_ends.feet_at_levels)
     loose_skin: bool = True  # loose clothes: learn the take's skin model at frame 0 even without skin_model
+    face_tol: float = 0.15  # with face_reseed: the seen face this far (m) from the pose's tells a lost body
+    face_turn: bool = False  # with face_reseed: seeds also with the torso turned onto the shoulder heading seen in the hull
     face_reseed: float = 0.8  # loose clothes: re-seed the body from the face at the hull's top when the pose's face is elsewhere, kept at this share of the pose's score (0: off)
 
 
@@ -294,11 +296,28 @@ class EllipsoidTracker(FoldStage):
         Share of the measured shoulder heading's disagreement by which the prediction is turned
         before the fit (when ``fit.yaw_weight`` > 0; default 0: turning it fully, 1.0, lost the
         body of kimono seed 33 at frame 57: the measurement's noise enters the velocity).
+    loose_skin : bool
+        In loose clothes (seen in the frame-0 model) learn and use the take's skin model as
+        with ``skin_model`` (default True; ``model/skin_model`` is then declared for every
+        take, NaN when the dancer is not in loose clothes). 300-frame kimono seeds 33 / 34:
+        labels 41.0 -> 73.4 % / 35.2 -> 50.5 %.
+    loose_feet : bool
+        In loose clothes search the two feet below lower slabs too
+        (:func:`~dancestream.stages.bare_ends.feet_at_levels`: a low hem or the hull between close
+        feet joins them at the frame-0 slab). Default False: seed 33 got worse (73.4 -> 62.4 %).
+    face_reseed, face_tol : float
+        In loose clothes (with a skin model), when the face seen just under the hull's top lies
+        more than ``face_tol`` m from the pose's face, re-seed the whole body from it
+        (:mod:`~dancestream.stages.head_first`), kept at ``face_reseed`` times the pose's score
+        (0: off): a lost pose sits in the robe's torso and explains as much of the hull.
+        ``face_turn``: also seeds with the torso turned onto the shoulder heading seen in the
+        hull (:func:`~dancestream.stages.head_first.torso_turned`); off by default (one lost
+        frame of seed 34: shoulders 16 -> 5 cm, but over 300 frames 72.2 -> 67.4 %).
     """
 
     name = "track.ellipsoids"
     inputs = ("hull/occupancy", "colour/rgb", "colour/surface")
-    version = "3"  # 2: limb re-seed trigger 0.5, loose-clothes mode; 3: hand anchors gated and checked
+    version = "4"  # 2: limb re-seed trigger 0.5, loose-clothes mode; 3: hand anchors gated and checked; 4: skin model and face re-seeds in loose clothes
 
     def outputs(self, ctx: Context) -> dict[str, Var]:
         lab = dict(label_attrs())
@@ -350,8 +369,9 @@ class EllipsoidTracker(FoldStage):
             hand_check=float(g("hand_check", HAND_CHECK)), hand_refit=int(g("hand_refit", 0)),
             hand_trust=float(g("hand_trust", HAND_TRUST)),
             hand_gate=tuple(float(v) for v in g("hand_gate", HAND_GATE)),
-            yaw_start=float(g("yaw_start", 0.0)), loose_feet=bool(g("loose_feet", True)), loose_skin=bool(g("loose_skin", True)),
-            face_reseed=float(g("face_reseed", 0.8)),
+            yaw_start=float(g("yaw_start", 0.0)), loose_feet=bool(g("loose_feet", False)), loose_skin=bool(g("loose_skin", True)),
+            face_reseed=float(g("face_reseed", 0.8)), face_tol=float(g("face_tol", 0.15)),
+            face_turn=bool(g("face_turn", False)),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -535,9 +555,10 @@ class EllipsoidTracker(FoldStage):
             # face tells a lost body (head_first)
             top = hf.hull_top(cpts, cw)
             face = None if top is None else hf.face_at_top(inputs["colour/surface"], inputs["colour/rgb"], grid, idx, top, m.skin_size[0], skm)
-            if hf.face_contradicts(m, *m.frames(ang, root), face):
+            if hf.face_contradicts(m, *m.frames(ang, root), face, static.face_tol):
                 ang, root, info, whole = hf.reseed_from_face(m, cpts, cw, ang, root, info, face, top, static.fit, **kw,
-                                                             skin=lambda W, o: skin_agreement(m, W, o, regions), keep=static.face_reseed)
+                                                             skin=lambda W, o: skin_agreement(m, W, o, regions), keep=static.face_reseed,
+                                                             fine=pts if static.face_turn else None)
         seen = find_feet(pts, idx, m, W0, o0, gate=np.inf) if static.feet and loose else None  # only loose limbs use it
         ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
                                                     capped=static.limb_capped, veto=static.anchor_veto,
