@@ -498,6 +498,9 @@ def test_face_at_the_hull_top_reseeds_a_body_lost_in_it(phantom_take, tracked3, 
     lost[0] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(np.array([0.0, 0.0, np.pi / 2])) @ kin.rotvec_to_matrix(ang[0]))
     lroot = root - [0.0, 0.0, 0.3]
     assert hf.face_contradicts(m, *m.frames(lost, lroot), face) and not hf.face_contradicts(m, *m.frames(ang, root), face)
+    back = ang.copy()  # turned a half turn in place: the face on the other side of the head
+    back[0] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(np.array([0.0, 0.0, np.pi])) @ kin.rotvec_to_matrix(ang[0]))
+    assert hf.face_turned(m, *m.frames(back, root), face, top) and not hf.face_turned(m, *m.frames(ang, root), face, top)
     idx = lb.occupied_voxels(frames[3]["hull/occupancy"])
     hull = ht.HullLookup.build(idx, g, cpts)
     part, dist, _ = ft.assign(cpts, *m.frames(lost, lroot), m)

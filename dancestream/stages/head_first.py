@@ -68,6 +68,22 @@ def face_contradicts(model: BodyModel, W: np.ndarray, o: np.ndarray, face: np.nd
     return bool(np.all(np.isfinite(p)) and np.linalg.norm(p - face) > tol)
 
 
+def face_turned(model: BodyModel, W: np.ndarray, o: np.ndarray, face: np.ndarray | None, top: np.ndarray | None,
+                max_angle: float = np.pi / 2, min_offset: float = 0.03) -> bool:
+    """Whether the seen face lies on another side of the head than the pose's: the horizontal
+    directions from the hull's top ``top`` to ``face`` and from the pose's head top to its face
+    differ by more than ``max_angle`` (a head turned by a half turn keeps its face within a
+    face's offset of where it was); False when either offset is under ``min_offset`` m."""
+    if face is None or top is None:
+        return False
+    p = face_position(model, W, o)
+    u, v = (face - top)[:2], (p - o[_FACE])[:2]
+    nu, nv = float(np.linalg.norm(u)), float(np.linalg.norm(v))
+    if not (np.isfinite(nv) and nu >= min_offset and nv >= min_offset):
+        return False
+    return bool(u @ v < np.cos(max_angle) * nu * nv)
+
+
 def _yaw(v: np.ndarray) -> float:
     return float(np.arctan2(v[1], v[0]))
 

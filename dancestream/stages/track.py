@@ -103,6 +103,7 @@ class TrackerStatic:
     loose_feet: bool = False  # loose clothes: the feet searched below lower slabs too (bare_ends.feet_at_levels)
     loose_skin: bool = True  # loose clothes: learn the take's skin model at frame 0 even without skin_model
     face_tol: float = 0.15  # with face_reseed: the seen face this far (m) from the pose's tells a lost body
+    face_flip: bool = False  # with face_reseed: a face seen on another side of the head than the pose's also tells a lost body
     face_turn: bool = False  # with face_reseed: seeds also with the torso turned onto the shoulder heading seen in the hull
     face_reseed: float = 0.8  # loose clothes: re-seed the body from the face at the hull's top when the pose's face is elsewhere, kept at this share of the pose's score (0: off)
 
@@ -371,7 +372,7 @@ class EllipsoidTracker(FoldStage):
             hand_gate=tuple(float(v) for v in g("hand_gate", HAND_GATE)),
             yaw_start=float(g("yaw_start", 0.0)), loose_feet=bool(g("loose_feet", False)), loose_skin=bool(g("loose_skin", True)),
             face_reseed=float(g("face_reseed", 0.8)), face_tol=float(g("face_tol", 0.15)),
-            face_turn=bool(g("face_turn", False)),
+            face_turn=bool(g("face_turn", False)), face_flip=bool(g("face_flip", False)),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -555,7 +556,8 @@ class EllipsoidTracker(FoldStage):
             # face tells a lost body (head_first)
             top = hf.hull_top(cpts, cw)
             face = None if top is None else hf.face_at_top(inputs["colour/surface"], inputs["colour/rgb"], grid, idx, top, m.skin_size[0], skm)
-            if hf.face_contradicts(m, *m.frames(ang, root), face, static.face_tol):
+            Wf, of = m.frames(ang, root)
+            if hf.face_contradicts(m, Wf, of, face, static.face_tol) or (static.face_flip and hf.face_turned(m, Wf, of, face, top)):
                 ang, root, info, whole = hf.reseed_from_face(m, cpts, cw, ang, root, info, face, top, static.fit, **kw,
                                                              skin=lambda W, o: skin_agreement(m, W, o, regions), keep=static.face_reseed,
                                                              fine=pts if static.face_turn else None)
