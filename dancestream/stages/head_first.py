@@ -13,12 +13,16 @@ re-seed fits them with the face as an anchor
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from dancestream.model import kinematics as kin
 from dancestream.model.body import BodyModel
 from dancestream.stages import skin as sk
-from dancestream.stages.fitting import apply_update
+from dancestream.stages import torso_yaw as ty
+from dancestream.stages.fitting import apply_update, fit_articulated
+from dancestream.stages.reseed import _body_score
 
 P = 11
 _FACE = 0  # the face's anchor row and part (the Head)
@@ -135,8 +139,6 @@ def torso_turned(model: BodyModel, angles: np.ndarray, root: np.ndarray, pts: np
     shoulders (:func:`dancestream.stages.torso_yaw.torso_yaws`; of the axis' two directions the
     one nearest the pose's line: the face has told front from back); None when the slice
     measures nothing or the turn is under 10 degrees."""
-    from dancestream.stages import torso_yaw as ty
-
     W, o = model.frames(angles, root)
     yaw = ty.nearest_headings(ty.torso_yaws(pts, model, W, o), o)
     if not np.isfinite(yaw[1]):
@@ -161,14 +163,10 @@ def reseed_from_face(model: BodyModel, pts: np.ndarray, weight: np.ndarray, angl
     the parts outside the hull, plus ``skin(W, o)`` times a tenth of the frame-0 weight) is
     kept when it scores at least ``keep`` times the current pose's: the current pose, whose
     face is elsewhere, is wrong about the head at least, and the limbs are re-seeded after.
-    With ``fine`` (the frame's hull voxel centres) each seed is also tried with its torso turned onto the shoulder heading
-    measured in the hull (:func:`torso_turned`: the head may look elsewhere than the chest).
+    With ``fine`` (the frame's hull voxel centres) each seed is also tried with its torso
+    turned onto the shoulder heading measured in the hull (:func:`torso_turned`: the head may
+    look elsewhere than the chest).
     Returns angles, root, info and whether the body was re-seeded."""
-    from dataclasses import replace
-
-    from dancestream.stages.fitting import fit_articulated
-    from dancestream.stages.reseed import _body_score
-
     bonus = 0.1 * float(model.core_weight.sum())
 
     def score(a_, r_, inf_):
