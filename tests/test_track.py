@@ -533,3 +533,74 @@ def test_face_at_the_hull_top_reseeds_a_body_lost_in_it(phantom_take, tracked3, 
     a2, r2, _, done = hf.reseed_from_face(m, cpts, cw, lost, lroot, {"assign": part, "dist": dist}, face, top, static.fit, hull=hull)
     assert done
     assert np.linalg.norm(m.joints(a2, r2) - mot[3], axis=1).max() < 0.06
+
+
+def test_a_hand_seen_far_from_a_lost_arm_reseeds_it(phantom_take, tracked3, coarse3):
+    """An arm lost while its hand was hidden: the hand seen again far from where the pose puts
+    it (beyond the gate around the prediction) is found by hand_check.lost_hands (not the face,
+    not a region of another size or out of the arm's reach) and re-seeds the arm bent toward
+    it (reseed.bent_towards), though nothing else tells the arm is lost."""
+    from dancestream.model import kinematics as kin
+    from dancestream.model.body import ANCHOR_PART
+    from dancestream.stages import fitting as ft
+    from dancestream.stages import hand_check as hc
+    from dancestream.stages import hull_terms as ht
+    from dancestream.stages import reseed as rs
+    from dancestream.stages import skin as sk
+
+    g, mot, frames, _ = phantom_take
+    _, static, model, last = tracked3
+    m, cpts, cw = coarse3
+    ang, root = last["pose/joint_angle"].copy(), last["pose/joint_position"][0]
+    ang[4] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(ang[4]) @ kin.rotvec_to_matrix(np.array([0.0, 0.0, -1.3])))  # L-UpperArm swung 75 degrees
+    ang[5] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(ang[5]) @ kin.rotvec_to_matrix(np.array([0.0, 1.0, 0.0])))  # elbow bent
+    W, o = m.frames(ang, root)
+    fr = frames[3]
+    idx = np.argwhere(fr["hull/occupancy"])
+    regions = sk.skin_regions(fr["colour/surface"], fr["colour/rgb"], g, occupied=idx)
+    size0 = np.array([m.skin_size[i] for i in ANCHOR_PART])
+    colour0 = np.array([m.skin_colour[i] for i in ANCHOR_PART])
+    hand = mot[3][JOINTS.index("l_wrist")]
+    true_r = int(np.argmin(np.linalg.norm(regions.centroid - hand, axis=1)))
+    face_r = int(np.argmin(np.linalg.norm(regions.centroid - mot[3][JOINTS.index("head_top")], axis=1)))
+    pred = hc.hand_offsets(m, W, o, regions.centroid[[true_r] * 3])
+    assert pred[2] > 0.15  # beyond track_robust's gate around the predicted hand
+    pick = np.array([face_r, -1, -1])
+    lost = hc.lost_hands(m, W, o, regions.centroid, regions.size, regions.colour, pick, size0, colour0, 3.0, 35.0)
+    assert lost[2] == true_r and lost[0] == -1
+    # a region of another size, or the right colour out of the arm's reach, is no hand
+    big = regions.size.copy()
+    big[true_r] = 4 * size0[2]
+    assert hc.lost_hands(m, W, o, regions.centroid, big, regions.colour, pick, size0, colour0, 3.0, 35.0)[2] != true_r
+    away = regions.centroid.copy()
+    away[true_r] = o[4] + [0.0, 1.0, 0.0]
+    assert hc.lost_hands(m, W, o, away, regions.size, regions.colour, pick, size0, colour0, 3.0, 35.0)[2] != true_r
+    # the arm bent toward the hand ends there
+    d0 = float(np.linalg.norm(m.skin_offset[5] - [m.bone_length[5], 0.0, 0.0]))
+    hull = ht.HullLookup.build(idx, g, cpts)
+    target = regions.centroid[true_r]
+    a_b = rs.bent_towards(m, ang, root, 4, 5, target, d0, hull)
+    Wb, ob = m.frames(a_b, root)
+    assert np.linalg.norm(ob[5] + Wb[5][:, 0] * (m.bone_length[5] + d0) - target) < 0.02
+    assert np.allclose(ob[4], o[4]) and np.allclose(a_b[[0, 1, 2, 3, 6, 7, 8, 9, 10]], ang[[0, 1, 2, 3, 6, 7, 8, 9, 10]])
+    # only the found hand tells the arm is lost (the weight tests switched off)
+    part, dist, _ = ft.assign(cpts, W, o, m)
+    info = {"assign": part, "dist": dist}
+    anchors = np.full((3, 3), np.nan)
+    anchors[0] = regions.centroid[face_r]
+    kw = dict(lost_ratio=0.0, unexplained_ratio=np.inf, hull=hull)
+    *_, none = rs.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw)
+    assert not none.any()
+    found = np.full((3, 3), np.nan)
+    found[2] = target
+    a2, r2, _, mask = rs.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw, found=found)
+    assert mask[4] == 1 and mask[5] == 1 and not mask[[2, 3]].any()
+    err = np.linalg.norm(kin.joints_from_frames(*m.frames(a2, r2), m.bone_length) - mot[3], axis=1)
+    assert err.max() < 0.06
+    # a found hand the hull's arm cannot reach is not taken (the fitted hand must land on it,
+    # the arm inside the hull); the arm's own candidates still run, as it was told lost
+    found[2] = target + [0.0, 0.0, 0.35]
+    a3, r3, _, _ = rs.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw, found=found)
+    W3, o3 = m.frames(a3, r3)
+    assert hc.hand_offsets(m, W3, o3, found)[2] > 0.1
+    assert np.linalg.norm(kin.joints_from_frames(W3, o3, m.bone_length) - mot[3], axis=1).max() < 0.06

@@ -90,3 +90,51 @@ def hand_allowed(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.n
         ok &= np.linalg.norm(c - o[a], axis=1) <= model.bone_length[a] + model.bone_length[i] + d0 + reach
         out[k] = ok
     return out
+
+
+def lost_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.ndarray, sizes: np.ndarray, colours: np.ndarray,
+               pick: np.ndarray, size0: np.ndarray, colour0: np.ndarray, size_ratio: float = 2.0, colour_dist: float = 30.0,
+               neck: float = GATE[0], reach: float = GATE[2], min_size: float | None = None) -> np.ndarray:
+    """Hands seen away from where the predicted pose ``(W, o)`` puts them: for each hand row
+    that took no region (``pick`` < 0), the unused skin region (centroids ``(R, 3)``, sizes
+    ``(R,)``, mean colours ``(R, 3)``) of a hand's size (within a factor ``size_ratio`` of the
+    frame-0 ``size0``) and colour (within ``colour_dist`` RGB of ``colour0``) that lies at the
+    arm's end as far as the torso tells it (not within ``neck`` m of the neck, within the arm's
+    reach + ``reach`` of the shoulder; the elbow's test of :func:`hand_allowed` is left out: a
+    lost arm's elbow is where the prediction went wrong). Best by size and colour, each region
+    once. With ``min_size``, smaller regions down to ``min_size`` voxels qualify too (the visible
+    part of a hidden hand: a hint to seed the arm from, not a hand to fit it to), and a region
+    may be each hand's.
+
+    A hand lost while hidden (held on the chest, behind the other arm) is far from the
+    prediction by the time it is seen again, so the gate around the prediction never takes it
+    back. These hands are not anchors of the fit: they are re-seed candidates of their arm
+    (:func:`dancestream.stages.reseed.reseed_limbs`, ``found``), kept only when the re-fitted arm
+    reaches them and explains the hull about as well.
+
+    Returns the region index per anchor row, -1 where none (and for the face)."""
+    out = np.full(len(ANCHOR_PART), -1, dtype=np.int64)
+    c = np.asarray(centroids, dtype=np.float64).reshape(-1, 3)
+    if len(c) == 0:
+        return out
+    used = set(int(r) for r in np.asarray(pick) if r >= 0)
+    ok = hand_allowed(model, W, o, c, neck=neck, elbow=0.0, reach=reach)
+    cost = np.full((len(ANCHOR_PART), len(c)), np.inf)
+    for k in HAND_ROWS:
+        if pick[k] >= 0 or not (size0[k] > 0):
+            continue
+        ls = np.abs(np.log(np.asarray(sizes, dtype=np.float64) / size0[k]))
+        dc = np.linalg.norm(np.asarray(colours, dtype=np.float64) - colour0[k], axis=1)
+        size_ok = ls <= np.log(size_ratio)
+        if min_size is not None:
+            size_ok |= (np.asarray(sizes) >= min_size) & (np.asarray(sizes) <= size_ratio * size0[k])
+        good = ok[k] & size_ok & (dc <= colour_dist)
+        good[list(used)] = False
+        cost[k, good] = np.minimum(ls[good] / np.log(size_ratio), 1.0) ** 2 + (dc[good] / colour_dist) ** 2
+    while np.isfinite(cost).any():
+        k, r = np.unravel_index(np.argmin(cost), cost.shape)
+        out[k] = r
+        cost[k, :] = np.inf
+        if min_size is None:
+            cost[:, r] = np.inf
+    return out

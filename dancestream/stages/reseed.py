@@ -15,6 +15,7 @@ import numpy as np
 from dancestream.model import kinematics as kin
 from dancestream.model.body import ANCHOR_PART, BodyModel
 from dancestream.stages.fitting import FitParams, apply_update, assign, fit_articulated
+from dancestream.stages.hand_check import hand_offsets
 from dancestream.stages.hull_terms import HullLookup, outside_share
 from dancestream.stages.torso_yaw import line_yaw, nearest_headings, wrap
 
@@ -38,6 +39,44 @@ def _turn_towards(x: np.ndarray, d: np.ndarray) -> np.ndarray:
     if s < 1e-9:
         return np.zeros(3)
     return ax / s * np.arctan2(s, c)
+
+
+def bent_towards(model: BodyModel, angles: np.ndarray, root: np.ndarray, a: int, c: int, target: np.ndarray, extra: float = 0.0,
+                 hull: HullLookup | None = None, n: int = 12) -> np.ndarray:
+    """Angles ``(11, 3)`` with limb ``(a, c)`` reaching ``target``: the child's bone extended by
+    ``extra`` (m; e.g. the hand beyond the wrist) ends there (two-bone inverse kinematics; straight
+    toward it when out of reach). Of the ``n`` elbows on the circle of solutions the one whose
+    two bones lie most inside ``hull`` is taken (ties: nearest the current elbow), else the
+    nearest the current elbow."""
+    W, o = model.frames(angles, root)
+    S = o[a]
+    l1, l2 = float(model.bone_length[a]), float(model.bone_length[c]) + extra
+    v = np.asarray(target, dtype=np.float64) - S
+    dist = float(np.linalg.norm(v))
+    if dist < 1e-6:
+        return np.array(angles, dtype=np.float64, copy=True)
+    u = v / dist
+    x = (l1**2 - l2**2 + dist**2) / (2 * dist)
+    r = np.sqrt(max(l1**2 - x**2, 0.0))
+    p = np.cross(u, [0.0, 0.0, 1.0]) if abs(u[2]) < 0.9 else np.cross(u, [1.0, 0.0, 0.0])
+    p /= np.linalg.norm(p)
+    q = np.cross(u, p)
+    t = 2 * np.pi * np.arange(n) / n
+    elbows = S + x * u + r * (np.cos(t)[:, None] * p + np.sin(t)[:, None] * q)
+    score = -np.linalg.norm(elbows - o[c], axis=1) * 1e-3  # ties: nearest the current elbow
+    if hull is not None and r > 0:
+        f = np.linspace(0.1, 0.9, 5)[:, None]
+        for k, e in enumerate(elbows):
+            seg = np.concatenate([S + f * (e - S), e + f * (target - e)])
+            score[k] += hull.inside(seg).mean()
+    e = elbows[int(np.argmax(score))]
+    ang, rt = np.array(angles, dtype=np.float64, copy=True), np.asarray(root, dtype=np.float64)
+    for part, d in ((a, e - S), (c, np.asarray(target) - e)):
+        W, o = model.frames(ang, rt)
+        delta = np.zeros((P, 3))
+        delta[part] = _turn_towards(W[part][:, 0], d / max(float(np.linalg.norm(d)), 1e-9))
+        ang, _ = apply_update(ang, rt, W, np.zeros(3), delta)
+    return ang
 
 
 def limb_reach(model: BodyModel, a: int, c: int, cut: float) -> float:
@@ -88,6 +127,11 @@ def reseed_limbs(
     far_foot: float = 0.15,
     loose_keep: float = 0.6,
     loose_outside: float = 0.3,
+    found: np.ndarray | None = None,
+    found_tol: float = 0.05,
+    hints: np.ndarray | None = None,
+    hint_gain: float = 1.05,
+    hint_ratio: float = 0.75,
 ) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
     """Detect limbs whose fit degraded and re-seed them.
 
@@ -120,6 +164,20 @@ def reseed_limbs(
     candidate turned toward a seen foot is fitted to it and kept when the foot lands within
     ``far_foot`` of it and the limb explains at least ``loose_keep`` of its current weight.
 
+    ``found`` ``(A, 3)``: hands seen away from the predicted ones that are not anchors
+    (:func:`dancestream.stages.hand_check.lost_hands`; NaN rows: none). Such a hand also tells
+    a lost arm; its candidate (the arm turned toward it, fitted with it as the hand's anchor) is
+    kept only when the fitted hand lands within ``found_tol`` m of it
+    (:func:`~dancestream.stages.hand_check.hand_offsets`), no part of the arm lies mostly outside
+    the hull, and the arm explains at least 0.9 of its current weight.
+
+    ``hints`` ``(A, 3)``: smaller skin regions where a hidden hand may be (NaN rows: none). A
+    limb found lost by the other tests is then first re-seeded bent toward its hand's hint
+    (without it as an anchor), kept when it explains ``hint_gain`` times more weight; a limb
+    with a hint and a part explaining less than ``hint_ratio`` of its frame-0 weight tries that
+    candidate alone (an arm held against the torso drifts while each part still explains more
+    than ``lost_ratio``).
+
     Returns angles, root, info and a ``(11,)`` uint8 mask of the re-seeded parts.
     """
     ang, rt = angles.copy(), root.copy()
@@ -137,6 +195,15 @@ def reseed_limbs(
                 hand = np.linalg.norm(model.skin_offset[i] - np.array([model.bone_length[i], 0, 0]))
                 if np.linalg.norm(anchors[k] - wrist) > hand + 0.12:
                     far[int(i)] = anchors[k]
+    seen_hand = {}  # part -> anchors with the found hand (for its candidate's fit)
+    if found is not None:
+        for k, i in enumerate(ANCHOR_PART):
+            plain = not any(int(i) == c_ for _, c_ in loose)
+            if plain and np.all(np.isfinite(found[k])) and int(i) not in far and (anchors is None or not np.all(np.isfinite(anchors[k]))):
+                far[int(i)] = found[k]
+                anc_k = np.full((len(ANCHOR_PART), 3), np.nan) if anchors is None else np.array(anchors, dtype=np.float64, copy=True)
+                anc_k[k] = found[k]
+                seen_hand[int(i)] = (k, anc_k)
     seen_foot = set()
     if feet_seen is not None:
         for i in {c for _, c in loose}:
@@ -167,15 +234,24 @@ def reseed_limbs(
         if (a, c) in loose:  # in loose clothes only what is bare (hand, foot) tells a lost limb,
             if c not in far and not (a, c) in outside:  # or the limb lying outside the hull
                 continue
-        elif min(ratio[a], ratio[c]) >= lost_ratio and c not in far and not unexplained:
-            continue
-        cands = []  # (part to turn, direction, straighten the child, without the hand)
         k_hand = [k for k, i in enumerate(ANCHOR_PART) if i == c]
+        hinted = hints is not None and c not in far and bool(k_hand) and bool(np.all(np.isfinite(hints[k_hand[0]])))
+        only_hint = False
+        if (a, c) not in loose and min(ratio[a], ratio[c]) >= lost_ratio and c not in far and not unexplained:
+            if not (hinted and min(ratio[a], ratio[c]) < hint_ratio):
+                continue
+            only_hint = True  # not lost by the weight tests: only the hint's candidate
+        cands = []  # (part to turn, direction, straighten the child, without the hand)
         seen = anchors is not None and bool(k_hand) and bool(np.all(np.isfinite(anchors[k_hand[0]])))
         if veto and seen and min(ratio[a], ratio[c]) < lost_ratio:
             cands.append((None, None, False, True))
         if c in far:  # try the seen hand first; keep it unless it explains clearly less
             cands.append((a, far[c] - joint, True, False))
+        n_hand = len(cands)  # the candidate before this one is the seen hand's
+        hint = hints[k_hand[0]] if hinted else None
+        if hinted:
+            cands.append((None, None, False, False))  # bent toward the hint (below)
+        n_hint = len(cands)
         if weight[free_c].sum() > 0:  # the child alone, toward what nobody explains near it
             cands.append((c, np.average(pts[free_c], axis=0, weights=weight[free_c]) - elbow, False, False))
         if weight[free].sum() > 0:
@@ -188,11 +264,15 @@ def reseed_limbs(
             cands.append((a, ev if ev @ ctr >= 0 else -ev, True, False))
         if (a, c) in loose and c in far:  # what is bare decides: only the seen hand's candidate
             cands = [(a, far[c] - joint, True, False)]
+        if only_hint:
+            cands = cands[n_hint - 1 : n_hint]
+            n_hand, n_hint = -1, 1
         n_own = len(cands)
         if sweep > 0 and min(ratio[a], ratio[c]) < lost_ratio:
             for d in _sweep_directions(W, o, a)[:sweep]:
                 cands.append((a, d, True, False))
-        best = (limb_score(model, have, a, c, capped) * (0.9 / gain if c in far else 1.0), ang, rt, info)
+        base = limb_score(model, have, a, c, capped)
+        best = (base * (0.9 / gain if c in far and c not in seen_hand else 1.0), ang, rt, info)
         if (a, c) in loose and c in far:  # the cloth may prefer the wrong pose
             best = (limb_score(model, have, a, c, capped) * loose_keep / gain, ang, rt, info)
         active = np.zeros(P, dtype=bool)
@@ -205,13 +285,22 @@ def reseed_limbs(
                 continue
             fits += 1
             a2, r2 = ang.copy(), rt.copy()
-            if turn is not None:
+            by_found = c in seen_hand and n_c == n_hand - 1
+            by_hint = hint is not None and n_c == n_hint - 1
+            d0 = float(np.linalg.norm(model.skin_offset[c] - [model.bone_length[c], 0.0, 0.0])) if (by_found or by_hint) else 0.0
+            if by_found:  # bent toward the found hand, the elbow where the hull is
+                a2 = bent_towards(model, ang, rt, a, c, found[seen_hand[c][0]], d0, hull)
+            elif by_hint:
+                a2 = bent_towards(model, ang, rt, a, c, hint, d0, hull)
+            elif turn is not None:
                 delta = np.zeros((P, 3))
                 delta[turn] = _turn_towards(W[turn][:, 0], d / np.linalg.norm(d))
                 a2, r2 = apply_update(ang, rt, W, np.zeros(3), delta)
-            if straight:
+            if straight and not (by_found or by_hint):
                 a2[c] = model.rest_angle[c]
             anc = anchors
+            if by_found:
+                anc = seen_hand[c][1]
             if unseen:
                 anc = anchors.copy()
                 anc[k_hand[0]] = np.nan
@@ -225,8 +314,14 @@ def reseed_limbs(
                 W2, o2 = model.frames(a2, r2)
                 if np.linalg.norm(o2[c] + W2[c] @ model.foot_anchor[c] - feet_seen[c]) > far_foot:
                     continue
+            if by_found:  # a hand not checked by the fit: the arm must reach it, inside the hull
+                W2, o2 = model.frames(a2, r2)
+                if not hand_offsets(model, W2, o2, anc)[seen_hand[c][0]] <= found_tol:
+                    continue
+                if hull is not None and outside_share(model, W2, o2, hull)[[a, c]].max() > 0.5:
+                    continue
             s2 = limb_score(model, h2, a, c, capped)
-            if s2 > gain * best[0]:
+            if s2 > (0.9 * base if by_found else (hint_gain if by_hint else gain) * best[0]):
                 best = (s2, a2, r2, inf2)
         if best[1] is not ang:
             _, ang, rt, _ = best

@@ -72,6 +72,12 @@ def single_thread():
 HAND_GATE = hc.GATE
 HAND_CHECK = 0.05
 HAND_TRUST = 0.02
+#: Lost hands (plain clothes): (size ratio, RGB distance) of hand_check.lost_hands.
+HAND_RESEED = (3.0, 35.0)
+#: ... used only for hands whose frame-0 region had at least this share of the face's size.
+HAND_MIN_SHARE = 0.25
+#: Fit overrides in plain clothes (not loose): hull points deep in the torso's core are not the arms'.
+PLAIN_FIT = {"torso_guard": 1.0}
 
 @dataclass
 class TrackerStatic:
@@ -90,11 +96,13 @@ class TrackerStatic:
     anchor_veto: bool = False
     limb_capped: bool = False
     limb_unexplained: float = 0.5
+    limb_lost: float = 0.5  # a limb with a part explaining less than this share of its frame-0 weight is re-seeded (lost_ratio of reseed.reseed_limbs)
     limb_sweep: int = 0
     anchor_gate: tuple = ()  # overrides of skin.track_robust (gate, sigma_dist, sigma_size, sigma_colour, max_cost)
     loose_ratio: float = 0.0  # 0: off
     velocity_torso: float | None = None  # damping of the head's, body's and waist's prediction (None: velocity)
     loose_fit: dict | None = None  # FitParams overrides for takes in loose clothes
+    plain_fit: dict | None = None  # FitParams overrides for takes in plain clothes (not loose)
     loose_velocity: float | None = None  # velocity_torso for takes in loose clothes
     hand_check: float = HAND_CHECK  # > 0: hand anchors kept only within this of the hands of a fit without them (m)
     hand_gate: tuple = HAND_GATE  # (neck, elbow, reach) of hand_check.hand_allowed; (): off
@@ -107,6 +115,8 @@ class TrackerStatic:
     face_tol: float = 0.15  # with face_reseed: the seen face this far (m) from the pose's tells a lost body
     face_flip: bool = False  # with face_reseed: a face seen on another side of the head than the pose's also tells a lost body
     face_turn: bool = False  # with face_reseed: seeds also with the torso turned onto the shoulder heading seen in the hull
+    hand_reseed: tuple = HAND_RESEED  # plain clothes: (size ratio, colour distance) of hand_check.lost_hands, hands seen far from the prediction re-seed their arm; (): off
+    hand_hint: float = 8.0  # with hand_reseed: skin regions of at least this many voxels (of a hand's colour, at the arm's end) seed a lost arm (0: off)
     face_reseed: float = 0.8  # loose clothes: re-seed the body from the face at the hull's top when the pose's face is elsewhere, kept at this share of the pose's score (0: off)
 
 
@@ -368,11 +378,11 @@ class EllipsoidTracker(FoldStage):
             grid=ctx.grid, joints_t0=j0, init=mode, recover=bool(g("recover", True)), fit=fit, coarse=int(coarse),
             velocity=float(g("velocity", 0.6)), reacquire=bool(g("reacquire", False)), feet=bool(g("feet", True)),
             skin_model=bool(g("skin_model", False)), anchor_veto=bool(g("anchor_veto", False)),
-            limb_capped=bool(g("limb_capped", False)), limb_unexplained=float(g("limb_unexplained", 0.5)),
+            limb_capped=bool(g("limb_capped", False)), limb_unexplained=float(g("limb_unexplained", 0.5)), limb_lost=float(g("limb_lost", 0.5)),
             limb_sweep=int(g("limb_sweep", 0)), anchor_gate=tuple(sorted(dict(g("anchor_gate", {})).items())),
             loose_ratio=float(g("loose_ratio", LOOSE_RATIO)),
             velocity_torso=None if g("velocity_torso") is None else float(g("velocity_torso")),
-            loose_fit=dict(g("loose_fit", LOOSE_FIT)), loose_velocity=float(g("loose_velocity", LOOSE_VELOCITY)),
+            loose_fit=dict(g("loose_fit", LOOSE_FIT)), plain_fit=dict(g("plain_fit", PLAIN_FIT)), loose_velocity=float(g("loose_velocity", LOOSE_VELOCITY)),
             hand_check=float(g("hand_check", HAND_CHECK)), hand_refit=int(g("hand_refit", 0)),
             hand_trust=float(g("hand_trust", HAND_TRUST)),
             hand_gate=tuple(float(v) for v in g("hand_gate", HAND_GATE)),
@@ -381,6 +391,7 @@ class EllipsoidTracker(FoldStage):
             loose_feet=bool(g("loose_feet", False)), loose_skin=bool(g("loose_skin", True)),
             face_reseed=float(g("face_reseed", 0.8)), face_tol=float(g("face_tol", 0.15)),
             face_turn=bool(g("face_turn", False)), face_flip=bool(g("face_flip", False)),
+            hand_reseed=tuple(float(v) for v in g("hand_reseed", HAND_RESEED)), hand_hint=float(g("hand_hint", 8.0)),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -490,6 +501,8 @@ class EllipsoidTracker(FoldStage):
             # are cloth, so follow turns with less damping and keep the model inside the hull
             static = replace(static, fit=replace(static.fit, **(static.loose_fit or {})),
                              velocity_torso=static.velocity_torso if static.loose_velocity is None else static.loose_velocity)
+        elif static.plain_fit:  # plain clothes: an arm held against the torso must not swallow it
+            static = replace(static, fit=replace(static.fit, **static.plain_fit))
         grid = static.grid
         idx, pts = _frame_inputs(grid, inputs)
         box = lb.Box(idx)
@@ -542,6 +555,17 @@ class EllipsoidTracker(FoldStage):
         for k, r in enumerate(pick):
             if r >= 0:
                 anchors[k], skin_size[k] = regions.centroid[r], regions.size[r]
+        found = np.full((len(ANCHORS), 3), np.nan)  # hands seen far from the prediction: re-seed candidates
+        lost = -np.ones(len(ANCHORS), dtype=np.int64)
+        hints = None
+        if static.hand_reseed and not loose:
+            # a frame-0 hand much smaller than the face was not seen well enough to know it by
+            hand0 = np.where(size0 >= HAND_MIN_SHARE * size0[0], size0, 0.0) if size0[0] > 0 else size0
+            lost = hc.lost_hands(m, W0, o0, regions.centroid, regions.size, regions.colour, pick, hand0, colour0, *static.hand_reseed)
+            found[lost >= 0] = regions.centroid[lost[lost >= 0]]
+            hint = hc.lost_hands(m, W0, o0, regions.centroid, regions.size, regions.colour, np.where(lost >= 0, lost, pick), hand0, colour0, *static.hand_reseed, min_size=static.hand_hint)
+            hints = np.full((len(ANCHORS), 3), np.nan)
+            hints[hint >= 0] = regions.centroid[hint[hint >= 0]]
         # articulated fit on block-averaged hull points
         cpts, cw, inv = coarse_with_inverse(idx, pts, static.coarse)
         prov_c, _, _ = ft.assign(cpts, W0, o0, m)
@@ -572,8 +596,11 @@ class EllipsoidTracker(FoldStage):
         seen = find_feet(pts, idx, m, W0, o0, gate=np.inf) if static.feet and loose else None  # only loose limbs use it
         ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
                                                     capped=static.limb_capped, veto=static.anchor_veto,
-                                                    unexplained_ratio=static.limb_unexplained, sweep=static.limb_sweep,
-                                                    feet_seen=seen, loose_ratio=static.loose_ratio)
+                                                    unexplained_ratio=static.limb_unexplained, sweep=static.limb_sweep, lost_ratio=static.limb_lost,
+                                                    feet_seen=seen, loose_ratio=static.loose_ratio, found=found, hints=hints if static.hand_hint > 0 else None)
+        for k in np.flatnonzero(lost >= 0):  # a found hand whose arm was re-seeded onto it is seen
+            if reseeded[ANCHOR_PART[k]] and not np.all(np.isfinite(anchors[k])):
+                anchors[k], skin_size[k] = regions.centroid[lost[k]], regions.size[lost[k]]
         if whole:
             reseeded[:] = 1
         vel = velocities(ang1, root1, ang, root)
