@@ -10,7 +10,8 @@ are fitted to the hull without their hands
 only when it lies where that fit puts the hand: within ``tol`` of the sphere of radius ``d0``
 (the frame-0 hand centroid's distance from the wrist; the hand bends at the wrist) about the
 fitted wrist (:func:`check_hands`). The kept hands then refine the fit
-(:func:`dancestream.stages.track.fit_checking_hands`).
+(:func:`dancestream.stages.track.fit_checking_hands`). A hand no region was taken for may be
+seen far from the prediction (:func:`lost_hands`): a re-seed candidate of its arm, not an anchor.
 """
 from __future__ import annotations
 
@@ -94,7 +95,7 @@ def hand_allowed(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.n
 
 def lost_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.ndarray, sizes: np.ndarray, colours: np.ndarray,
                pick: np.ndarray, size0: np.ndarray, colour0: np.ndarray, size_ratio: float = 2.0, colour_dist: float = 30.0,
-               neck: float = GATE[0], reach: float = GATE[2], min_size: float | None = None) -> np.ndarray:
+               neck: float = GATE[0], reach: float = GATE[2]) -> np.ndarray:
     """Hands seen away from where the predicted pose ``(W, o)`` puts them: for each hand row
     that took no region (``pick`` < 0), the unused skin region (centroids ``(R, 3)``, sizes
     ``(R,)``, mean colours ``(R, 3)``) of a hand's size (within a factor ``size_ratio`` of the
@@ -102,9 +103,7 @@ def lost_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.nda
     arm's end as far as the torso tells it (not within ``neck`` m of the neck, within the arm's
     reach + ``reach`` of the shoulder; the elbow's test of :func:`hand_allowed` is left out: a
     lost arm's elbow is where the prediction went wrong). Best by size and colour, each region
-    once. With ``min_size``, smaller regions down to ``min_size`` voxels qualify too (the visible
-    part of a hidden hand: a hint to seed the arm from, not a hand to fit it to), and a region
-    may be each hand's.
+    once.
 
     A hand lost while hidden (held on the chest, behind the other arm) is far from the
     prediction by the time it is seen again, so the gate around the prediction never takes it
@@ -125,16 +124,12 @@ def lost_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.nda
             continue
         ls = np.abs(np.log(np.asarray(sizes, dtype=np.float64) / size0[k]))
         dc = np.linalg.norm(np.asarray(colours, dtype=np.float64) - colour0[k], axis=1)
-        size_ok = ls <= np.log(size_ratio)
-        if min_size is not None:
-            size_ok |= (np.asarray(sizes) >= min_size) & (np.asarray(sizes) <= size_ratio * size0[k])
-        good = ok[k] & size_ok & (dc <= colour_dist)
+        good = ok[k] & (ls <= np.log(size_ratio)) & (dc <= colour_dist)
         good[list(used)] = False
-        cost[k, good] = np.minimum(ls[good] / np.log(size_ratio), 1.0) ** 2 + (dc[good] / colour_dist) ** 2
+        cost[k, good] = (ls[good] / np.log(size_ratio)) ** 2 + (dc[good] / colour_dist) ** 2
     while np.isfinite(cost).any():
         k, r = np.unravel_index(np.argmin(cost), cost.shape)
         out[k] = r
         cost[k, :] = np.inf
-        if min_size is None:
-            cost[:, r] = np.inf
+        cost[:, r] = np.inf
     return out

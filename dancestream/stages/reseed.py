@@ -129,9 +129,6 @@ def reseed_limbs(
     loose_outside: float = 0.3,
     found: np.ndarray | None = None,
     found_tol: float = 0.05,
-    hints: np.ndarray | None = None,
-    hint_gain: float = 1.05,
-    hint_ratio: float = 0.75,
 ) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
     """Detect limbs whose fit degraded and re-seed them.
 
@@ -166,17 +163,10 @@ def reseed_limbs(
 
     ``found`` ``(A, 3)``: hands seen away from the predicted ones that are not anchors
     (:func:`dancestream.stages.hand_check.lost_hands`; NaN rows: none). Such a hand also tells
-    a lost arm; its candidate (the arm turned toward it, fitted with it as the hand's anchor) is
-    kept only when the fitted hand lands within ``found_tol`` m of it
+    a lost arm; its candidate (the arm bent toward it, :func:`bent_towards`, and fitted with it
+    as the hand's anchor) is tried first and kept only when the fitted hand lands within ``found_tol`` m of it
     (:func:`~dancestream.stages.hand_check.hand_offsets`), no part of the arm lies mostly outside
     the hull, and the arm explains at least 0.9 of its current weight.
-
-    ``hints`` ``(A, 3)``: smaller skin regions where a hidden hand may be (NaN rows: none). A
-    limb found lost by the other tests is then first re-seeded bent toward its hand's hint
-    (without it as an anchor), kept when it explains ``hint_gain`` times more weight; a limb
-    with a hint and a part explaining less than ``hint_ratio`` of its frame-0 weight tries that
-    candidate alone (an arm held against the torso drifts while each part still explains more
-    than ``lost_ratio``).
 
     Returns angles, root, info and a ``(11,)`` uint8 mask of the re-seeded parts.
     """
@@ -234,24 +224,16 @@ def reseed_limbs(
         if (a, c) in loose:  # in loose clothes only what is bare (hand, foot) tells a lost limb,
             if c not in far and not (a, c) in outside:  # or the limb lying outside the hull
                 continue
-        k_hand = [k for k, i in enumerate(ANCHOR_PART) if i == c]
-        hinted = hints is not None and c not in far and bool(k_hand) and bool(np.all(np.isfinite(hints[k_hand[0]])))
-        only_hint = False
-        if (a, c) not in loose and min(ratio[a], ratio[c]) >= lost_ratio and c not in far and not unexplained:
-            if not (hinted and min(ratio[a], ratio[c]) < hint_ratio):
-                continue
-            only_hint = True  # not lost by the weight tests: only the hint's candidate
+        elif min(ratio[a], ratio[c]) >= lost_ratio and c not in far and not unexplained:
+            continue
         cands = []  # (part to turn, direction, straighten the child, without the hand)
+        k_hand = [k for k, i in enumerate(ANCHOR_PART) if i == c]
         seen = anchors is not None and bool(k_hand) and bool(np.all(np.isfinite(anchors[k_hand[0]])))
         if veto and seen and min(ratio[a], ratio[c]) < lost_ratio:
             cands.append((None, None, False, True))
         if c in far:  # try the seen hand first; keep it unless it explains clearly less
             cands.append((a, far[c] - joint, True, False))
-        n_hand = len(cands)  # the candidate before this one is the seen hand's
-        hint = hints[k_hand[0]] if hinted else None
-        if hinted:
-            cands.append((None, None, False, False))  # bent toward the hint (below)
-        n_hint = len(cands)
+        n_hand = len(cands)  # cands[n_hand - 1]: the seen hand's
         if weight[free_c].sum() > 0:  # the child alone, toward what nobody explains near it
             cands.append((c, np.average(pts[free_c], axis=0, weights=weight[free_c]) - elbow, False, False))
         if weight[free].sum() > 0:
@@ -264,9 +246,6 @@ def reseed_limbs(
             cands.append((a, ev if ev @ ctr >= 0 else -ev, True, False))
         if (a, c) in loose and c in far:  # what is bare decides: only the seen hand's candidate
             cands = [(a, far[c] - joint, True, False)]
-        if only_hint:
-            cands = cands[n_hint - 1 : n_hint]
-            n_hand, n_hint = -1, 1
         n_own = len(cands)
         if sweep > 0 and min(ratio[a], ratio[c]) < lost_ratio:
             for d in _sweep_directions(W, o, a)[:sweep]:
@@ -286,17 +265,14 @@ def reseed_limbs(
             fits += 1
             a2, r2 = ang.copy(), rt.copy()
             by_found = c in seen_hand and n_c == n_hand - 1
-            by_hint = hint is not None and n_c == n_hint - 1
-            d0 = float(np.linalg.norm(model.skin_offset[c] - [model.bone_length[c], 0.0, 0.0])) if (by_found or by_hint) else 0.0
             if by_found:  # bent toward the found hand, the elbow where the hull is
+                d0 = float(np.linalg.norm(model.skin_offset[c] - [model.bone_length[c], 0.0, 0.0]))
                 a2 = bent_towards(model, ang, rt, a, c, found[seen_hand[c][0]], d0, hull)
-            elif by_hint:
-                a2 = bent_towards(model, ang, rt, a, c, hint, d0, hull)
             elif turn is not None:
                 delta = np.zeros((P, 3))
                 delta[turn] = _turn_towards(W[turn][:, 0], d / np.linalg.norm(d))
                 a2, r2 = apply_update(ang, rt, W, np.zeros(3), delta)
-            if straight and not (by_found or by_hint):
+            if straight and not by_found:
                 a2[c] = model.rest_angle[c]
             anc = anchors
             if by_found:
@@ -321,7 +297,7 @@ def reseed_limbs(
                 if hull is not None and outside_share(model, W2, o2, hull)[[a, c]].max() > 0.5:
                     continue
             s2 = limb_score(model, h2, a, c, capped)
-            if s2 > (0.9 * base if by_found else (hint_gain if by_hint else gain) * best[0]):
+            if s2 > (0.9 * base if by_found else gain * best[0]):
                 best = (s2, a2, r2, inf2)
         if best[1] is not ang:
             _, ang, rt, _ = best

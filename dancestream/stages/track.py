@@ -14,7 +14,8 @@ colour, a hand's region only at its arm's end and only where a fit without the h
 (:mod:`~dancestream.stages.hand_check`); the feet seen near the floor anchor the shins, and under a robe the lower legs seen
 below its hem give each shin a line (:func:`~dancestream.stages.hull_terms.shin_lines`); the knees
 bend forward only. Limbs whose fit degrades are re-seeded
-(:func:`~dancestream.stages.reseed.reseed_limbs`); when the body is lost (little of the hull
+(:func:`~dancestream.stages.reseed.reseed_limbs`; in plain clothes also an arm whose hand is seen
+again far from the prediction, :func:`~dancestream.stages.hand_check.lost_hands`); when the body is lost (little of the hull
 explained, head lost, or head/body/waist outside the hull) it is re-seeded from the hull and
 from turned copies of the pose (:func:`~dancestream.stages.reseed.reseed_body`), and the
 velocities of re-seeded parts are zeroed. Labels are not copied from frame to frame:
@@ -74,8 +75,6 @@ HAND_CHECK = 0.05
 HAND_TRUST = 0.02
 #: Lost hands (plain clothes): (size ratio, RGB distance) of hand_check.lost_hands.
 HAND_RESEED = (3.0, 35.0)
-#: ... used only for hands whose frame-0 region had at least this share of the face's size.
-HAND_MIN_SHARE = 0.25
 #: Fit overrides in plain clothes (not loose): hull points deep in the torso's core are not the arms'.
 PLAIN_FIT = {"torso_guard": 1.0}
 
@@ -116,7 +115,6 @@ class TrackerStatic:
     face_flip: bool = False  # with face_reseed: a face seen on another side of the head than the pose's also tells a lost body
     face_turn: bool = False  # with face_reseed: seeds also with the torso turned onto the shoulder heading seen in the hull
     hand_reseed: tuple = HAND_RESEED  # plain clothes: (size ratio, colour distance) of hand_check.lost_hands, hands seen far from the prediction re-seed their arm; (): off
-    hand_hint: float = 8.0  # with hand_reseed: skin regions of at least this many voxels (of a hand's colour, at the arm's end) seed a lost arm (0: off)
     face_reseed: float = 0.8  # loose clothes: re-seed the body from the face at the hull's top when the pose's face is elsewhere, kept at this share of the pose's score (0: off)
 
 
@@ -289,6 +287,22 @@ class EllipsoidTracker(FoldStage):
         the gate follows the drifting prediction. ``hand_refit``: iterations of the fit with the
         kept hands from the fit without them (0: the whole fit again from the prediction);
         ``hand_trust``: hands within this (m) of the predicted ones skip the check (one fit).
+    hand_reseed : (size ratio, colour distance)
+        Plain clothes (not loose): a hand lost while hidden (held on the chest) is far from the
+        prediction when it is seen again, beyond the gate around it. A skin region of a hand's
+        size (within ``size ratio`` of the frame-0 hand's) and colour (within ``colour distance``
+        RGB) at the arm's end, not taken by an anchor (:func:`~dancestream.stages.hand_check.lost_hands`),
+        then re-seeds its arm bent toward it (:func:`~dancestream.stages.reseed.reseed_limbs`,
+        ``found``), kept when the fitted hand lands on it, the arm inside the hull, explaining at
+        least 0.9 of its current weight; the hand is then an anchor of the frame. Default
+        (3.0, 35.0); () switches it off. 300-frame plain p41 (with ``plain_fit``): the right arm
+        lost f159-169 (hand seen 2-4 cm from the truth, the fit 26-51 cm away) taken back at f162.
+    plain_fit : dict
+        :class:`~dancestream.stages.fitting.FitParams` overrides in plain clothes (not loose);
+        default ``{"torso_guard": 1.0}``: hull points deep in the Body/Waist core are not the
+        arms' (an arm held against the torso otherwise takes the chest's points and drifts while
+        explaining as much as the true arm). p41 failure frames 77 -> 43 (with ``hand_reseed``
+        34), p43 25 -> 24.
     velocity_torso : float, optional
         Damping of the head's, body's and waist's (and the root's) prediction; default
         ``velocity``.
@@ -391,7 +405,7 @@ class EllipsoidTracker(FoldStage):
             loose_feet=bool(g("loose_feet", False)), loose_skin=bool(g("loose_skin", True)),
             face_reseed=float(g("face_reseed", 0.8)), face_tol=float(g("face_tol", 0.15)),
             face_turn=bool(g("face_turn", False)), face_flip=bool(g("face_flip", False)),
-            hand_reseed=tuple(float(v) for v in g("hand_reseed", HAND_RESEED)), hand_hint=float(g("hand_hint", 8.0)),
+            hand_reseed=tuple(float(v) for v in g("hand_reseed", HAND_RESEED)),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -557,15 +571,9 @@ class EllipsoidTracker(FoldStage):
                 anchors[k], skin_size[k] = regions.centroid[r], regions.size[r]
         found = np.full((len(ANCHORS), 3), np.nan)  # hands seen far from the prediction: re-seed candidates
         lost = -np.ones(len(ANCHORS), dtype=np.int64)
-        hints = None
         if static.hand_reseed and not loose:
-            # a frame-0 hand much smaller than the face was not seen well enough to know it by
-            hand0 = np.where(size0 >= HAND_MIN_SHARE * size0[0], size0, 0.0) if size0[0] > 0 else size0
-            lost = hc.lost_hands(m, W0, o0, regions.centroid, regions.size, regions.colour, pick, hand0, colour0, *static.hand_reseed)
+            lost = hc.lost_hands(m, W0, o0, regions.centroid, regions.size, regions.colour, pick, size0, colour0, *static.hand_reseed)
             found[lost >= 0] = regions.centroid[lost[lost >= 0]]
-            hint = hc.lost_hands(m, W0, o0, regions.centroid, regions.size, regions.colour, np.where(lost >= 0, lost, pick), hand0, colour0, *static.hand_reseed, min_size=static.hand_hint)
-            hints = np.full((len(ANCHORS), 3), np.nan)
-            hints[hint >= 0] = regions.centroid[hint[hint >= 0]]
         # articulated fit on block-averaged hull points
         cpts, cw, inv = coarse_with_inverse(idx, pts, static.coarse)
         prov_c, _, _ = ft.assign(cpts, W0, o0, m)
@@ -597,7 +605,7 @@ class EllipsoidTracker(FoldStage):
         ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
                                                     capped=static.limb_capped, veto=static.anchor_veto,
                                                     unexplained_ratio=static.limb_unexplained, sweep=static.limb_sweep, lost_ratio=static.limb_lost,
-                                                    feet_seen=seen, loose_ratio=static.loose_ratio, found=found, hints=hints if static.hand_hint > 0 else None)
+                                                    feet_seen=seen, loose_ratio=static.loose_ratio, found=found)
         for k in np.flatnonzero(lost >= 0):  # a found hand whose arm was re-seeded onto it is seen
             if reseeded[ANCHOR_PART[k]] and not np.all(np.isfinite(anchors[k])):
                 anchors[k], skin_size[k] = regions.centroid[lost[k]], regions.size[lost[k]]
