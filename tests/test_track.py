@@ -533,3 +533,104 @@ def test_face_at_the_hull_top_reseeds_a_body_lost_in_it(phantom_take, tracked3, 
     a2, r2, _, done = hf.reseed_from_face(m, cpts, cw, lost, lroot, {"assign": part, "dist": dist}, face, top, static.fit, hull=hull)
     assert done
     assert np.linalg.norm(m.joints(a2, r2) - mot[3], axis=1).max() < 0.06
+
+
+def test_bare_feet_below_a_robe_outweigh_its_cloth(tracked3, coarse3):
+    """Cloth hanging in front of the shins (a robe pulled forward by a lifted knee) drags the
+    feet off the floor blobs; with the points below the frame-0 feet slab weighted up
+    (``FitParams.foot_gain``) the fitted feet stay where the fit without the cloth puts them."""
+    from dataclasses import replace
+
+    from dancestream.stages import fitting as ft
+
+    m, cpts, cw = coarse3
+    _, static, _, last = tracked3
+    ang, root = last["pose/joint_angle"], last["pose/joint_position"][0]
+    slab = float(np.nanmax(m.slab_top))
+    assert np.isfinite(slab) and np.sum(cpts[:, 2] < slab) >= 10
+    W, o = m.frames(ang, root)
+    cloth = []
+    for i in (8, 10):  # a sheet 9 cm in front of each shin, from its knee down to the slab
+        t = np.linspace(0.0, 1.0, 12)[:, None]
+        line = o[i] + t * (W[i][:, 0] * m.bone_length[i])
+        fwd = W[i][:, 2] - W[i][:, 0] * (W[i][:, 2] @ W[i][:, 0])
+        cloth.append((line + 0.09 * fwd / np.linalg.norm(fwd))[line[:, 2] > slab])
+    cloth = np.concatenate(cloth)
+    pts, w = np.r_[cpts, cloth], np.r_[cw, np.full(len(cloth), 8.0 * np.median(cw))]
+
+    def feet(params, p, wt):
+        a, r, _ = ft.fit_articulated(m, p, wt, ang, root, None, params)
+        Wf, of = m.frames(a, r)
+        return np.array([of[i] + Wf[i] @ m.foot_anchor[i] for i in (8, 10)])
+
+    ref = feet(static.fit, cpts, cw)
+    plain = np.linalg.norm(feet(static.fit, pts, w) - ref, axis=1).max()
+    gained = np.linalg.norm(feet(replace(static.fit, foot_gain=3.0), pts, w) - ref, axis=1).max()
+    assert plain > 0.04 and gained < 0.65 * plain  # 6.6 -> 3.5 cm
+    # weights: only the points below the slab are scaled
+    wf = ft.foot_weighted(m, pts, w, 3.0)
+    low = pts[:, 2] < slab
+    assert np.allclose(wf[low], 3.0 * w[low]) and np.array_equal(wf[~low], w[~low])
+    assert ft.foot_weighted(m, pts, w, 1.0) is w
+
+
+def test_loose_labels_leave_the_sleeve_bag_to_the_trunk(tracked3):
+    """In loose clothes the final labels come from the cores: points hanging 1.5 core radii
+    below a forearm (inside its frame-0 labelling section, which holds the T-pose's sleeve bag)
+    next to a trunk go to the trunk, not to the arm."""
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import label_key as lk
+    from dancestream.stages import labelling as lb
+
+    _, _, model, last = tracked3
+    m = BodyModel.from_store(model)
+    sec = m.section.copy()
+    i = 3  # R-ForeArm, with a sleeve bag reaching 4 core radii down its local z
+    sec[i, 5] = 4.0 * m.core[i, 5]
+    cs = lk.core_sections(m.core, 1.0)
+    assert np.array_equal(cs, m.core) and np.allclose(lk.core_sections(m.core, 1.2)[:, 4:6], 1.2 * m.core[:, 4:6])
+    W, o = m.frames(last["pose/joint_angle"], last["pose/joint_position"][0])
+    x = np.linspace(0.3, 0.7, 5) * m.bone_length[i]
+    off = m.core[i, 3] + 1.5 * m.core[i, 5]
+    pts = o[i] + np.stack([x, np.full(5, m.core[i, 2]), np.full(5, off)], 1) @ W[i].T
+    # a trunk 10 cm beyond them along the same axis
+    W2, o2 = W.copy(), o.copy()
+    W2[1], o2[1] = W[i], o[i] + W[i] @ np.array([0.0, m.core[i, 2], off + 0.10])
+    sec2, core2 = sec.copy(), cs.copy()
+    sec2[1, 0], sec2[1, 1] = core2[1, 0], core2[1, 1] = 0.0, m.bone_length[i]
+    assert np.all(lb.key_labels(pts, W2, o2, sec2) == i + 1)  # the bag's section claims them
+    assert np.all(lb.key_labels(pts, W2, o2, core2) == 2)  # the cores leave them to the Body
+
+
+def test_feet_follow_the_hip_line_when_the_legs_crossed():
+    """Legs that crossed under a robe (each shin's predicted foot over the other foot) take
+    each other's feet when matched by distance; matched by their order along the hip line, the
+    right foot goes to the right shin, unless the feet lie too close along that line."""
+    from types import SimpleNamespace
+
+    from dancestream.stages import init as ini
+
+    g = Grid()
+    ii, jj, kk = np.meshgrid(np.arange(200), np.arange(200), np.arange(12), indexing="ij")
+    idx_all = np.stack([ii.ravel(), jj.ravel(), kk.ravel()], axis=1)
+    cen = g.centres(idx_all)
+    # right hip on -y: the right foot at y = -0.10, the left at +0.08, apart
+    feet = [(np.abs(cen[:, 0] - 0.05) < 0.06) & (np.abs(cen[:, 1] - y) < 0.04) for y in (-0.10, 0.08)]
+    body = feet[0] | feet[1]
+    idx, pts = idx_all[body], cen[body]
+    true = [cen[f].mean(axis=0) for f in feet]
+    P = 11
+    slab = np.full(P, np.nan)
+    slab[[8, 10]] = 0.2
+    anchor = np.full((P, 3), np.nan)
+    anchor[8], anchor[10] = true[1] + [0.0, 0.02, 0.0], true[0] + [0.0, -0.02, 0.0]  # crossed: R-Shin over the left foot
+    m = SimpleNamespace(slab_top=slab, foot_anchor=anchor)
+    W, o = np.repeat(np.eye(3)[None], P, axis=0), np.zeros((P, 3))
+    o[7], o[9] = [0.05, -0.09, 0.9], [0.05, 0.09, 0.9]  # hips: R-Thigh's and L-Thigh's joints
+    by_dist = ini.feet_observed(pts, idx, m, W, o, gate=np.inf)
+    assert np.linalg.norm(by_dist[8] - true[1]) < 0.01  # swapped
+    by_hips = ini.feet_observed(pts, idx, m, W, o, gate=np.inf, lateral=0.05)
+    assert np.linalg.norm(by_hips[8] - true[0]) < 0.01 and np.linalg.norm(by_hips[10] - true[1]) < 0.01
+    o2 = o.copy()
+    o2[7], o2[9] = [-0.09, 0.0, 0.9], [0.09, 0.0, 0.9]  # hip line across the feet's line: too close along it
+    assert np.linalg.norm(ini.feet_observed(pts, idx, m, W, o2, gate=np.inf, lateral=0.05)[8] - true[1]) < 0.01

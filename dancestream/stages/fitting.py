@@ -114,6 +114,7 @@ class FitParams:
     inside_sigma: float = 0.02  # metres
     inside_chain: bool = False  # the inside term moves the sample's whole chain (whole-body re-seeds)
     head_gain: float = 1.0  # weight of the head's points relative to the others' (the head is never clothed)
+    foot_gain: float = 1.0  # weight of the points below the frame-0 feet slab (model.slab_top) relative to the others' (bare feet below a robe)
     knee_min: float = 0.05  # radians: the knees bend forward only (flexion about the thigh's local y)
     knee_limit: float = 2.0  # weight of the one-sided knee limit (share of the data weight per rad^2)
     torso_guard: float = 0.0  # > 0: hull points this deep in the Body/Waist core are not the arms' (off: 1.0 helps plain takes, not kimono)
@@ -276,6 +277,17 @@ def calibrate_sections(
     return m.core, m.extra_core
 
 
+def foot_weighted(model: BodyModel, pts: np.ndarray, weight: np.ndarray, gain: float) -> np.ndarray:
+    """Point weights ``(N,)`` of the fit: ``weight`` times ``gain`` for the points below the
+    frame-0 feet slab (the highest ``model.slab_top``; the floor does not move), where a robe
+    leaves the feet and lower shins bare; ``weight`` itself when ``gain`` is 1 or the model has
+    no slab."""
+    top = model.slab_top[np.isfinite(model.slab_top)]
+    if gain == 1.0 or len(top) == 0:
+        return weight
+    return np.where(pts[:, 2] < float(top.max()), weight * gain, weight)
+
+
 def fit_articulated(
     model: BodyModel,
     pts: np.ndarray,
@@ -318,6 +330,7 @@ def fit_articulated(
     wtot = float(model.core_weight.sum()) if np.sum(model.core_weight) > 0 else float(weight.sum())
     act = np.ones(P, dtype=bool) if active is None else np.asarray(active, dtype=bool)
     colmask = np.concatenate([[act[0]] * 3, np.repeat(act, 3)])
+    wfit = foot_weighted(model, pts, weight, params.foot_gain)
     for it in range(params.n_iter):
         W, o = model.frames(ang, rt)
         parts, Ws, os_, secs, flags = cores(model, W, o)
@@ -329,7 +342,7 @@ def fit_articulated(
         keep = dist < cut
         H = np.zeros((3 + 3 * P, 3 + 3 * P))
         g = np.zeros(3 + 3 * P)
-        fk.add_section_terms(H, g, pts, weight, dist, sidx, keep, cut, parts, Ws, os_, secs, flags, o, params.head_gain)
+        fk.add_section_terms(H, g, pts, wfit, dist, sidx, keep, cut, parts, Ws, os_, secs, flags, o, params.head_gain)
         # skin anchors. Face: a point fixed on the head sits on the observed centroid. Hands: the
         # hand bends at the wrist, so only the wrist's distance to the hand centroid is kept.
         if anchors is not None:

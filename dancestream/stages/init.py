@@ -158,10 +158,16 @@ def foot_anchors0(pts: np.ndarray, labels: np.ndarray, joints: np.ndarray, slab:
     return anc, top
 
 
-def feet_observed(pts: np.ndarray, idx: np.ndarray, model, W: np.ndarray, o: np.ndarray, gate: float = 0.15) -> np.ndarray | None:
+def feet_observed(pts: np.ndarray, idx: np.ndarray, model, W: np.ndarray, o: np.ndarray, gate: float = 0.15,
+                  lateral: float = 0.0) -> np.ndarray | None:
     """Centroids ``(11, 3)`` of the two connected blobs of hull voxels below the frame-0 slab
     height (the feet and lower shins, visible below a robe), matched to the predicted foot
-    anchors; None when the feet are not two separate blobs near their predictions."""
+    anchors; None when the feet are not two separate blobs near their predictions.
+
+    With ``lateral`` > 0 the blobs are matched by their order along the posed hip line instead
+    (the right foot on the right hip's side) when they lie more than ``lateral`` m apart along
+    it: legs the fit let cross under a robe would otherwise take each other's feet and keep
+    them."""
     shins = np.flatnonzero(np.isfinite(model.slab_top))
     if len(shins) != 2:
         return None
@@ -185,6 +191,15 @@ def feet_observed(pts: np.ndarray, idx: np.ndarray, model, W: np.ndarray, o: np.
         match = (0, 1)
     else:
         match = (1, 0)
+    if lateral > 0:
+        hips = [int(kin.PARENT_INDEX[i]) for i in shins]  # the thighs' joints are the hips
+        lat = o[hips[0]] - o[hips[1]]
+        lat[2] = 0.0
+        n = float(np.linalg.norm(lat))
+        if n > 1e-6:
+            side = (cent - 0.5 * (o[hips[0]] + o[hips[1]])) @ (lat / n)  # toward shins[0]'s hip
+            if abs(side[0] - side[1]) > lateral:
+                match = (0, 1) if side[0] > side[1] else (1, 0)
     out = np.full((len(PARTS), 3), np.nan)
     for k, i in enumerate(shins):
         if d[k, match[k]] < gate:

@@ -25,6 +25,7 @@ predicted pose.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -107,12 +108,14 @@ class TrackerStatic:
     face_tol: float = 0.15  # with face_reseed: the seen face this far (m) from the pose's tells a lost body
     face_flip: bool = False  # with face_reseed: a face seen on another side of the head than the pose's also tells a lost body
     face_turn: bool = False  # with face_reseed: seeds also with the torso turned onto the shoulder heading seen in the hull
+    feet_lateral: float = 0.05  # loose clothes: the two feet seen are matched to the shins by their order along the hip line when this far apart along it (m; 0: by distance)
+    loose_label_core: float = 1.0  # loose clothes: final labels' containment from the cores with radii x this (0: the frame-0 labelling sections)
     face_reseed: float = 0.8  # loose clothes: re-seed the body from the face at the hull's top when the pose's face is elsewhere, kept at this share of the pose's score (0: off)
 
 
 #: Loose-clothes mode (see ``EllipsoidTracker``): section/core width ratio, fit overrides, torso velocity.
 LOOSE_RATIO = 1.6
-LOOSE_FIT = {"inside_weight": 0.02}
+LOOSE_FIT = {"inside_weight": 0.02, "yaw_weight": 0.05, "foot_gain": 3.0}
 LOOSE_VELOCITY = 0.9
 
 SKIN_VALUES = int(np.prod(sk.BINS)) + 9  # length of skin.SkinModel.to_array()
@@ -288,11 +291,15 @@ class EllipsoidTracker(FoldStage):
         (:func:`dancestream.stages.reseed.loose_limbs`; plain takes stay below 1.3): the torso
         is predicted with ``loose_velocity`` (default 0.9: under a robe the hull's torso is round
         and a spin is only followed by its momentum and the face), the fit uses ``loose_fit``
-        (default ``{"inside_weight": 0.02}``: the model stays inside the hull; with
-        ``"yaw_weight": 0.05`` the shoulder and hip lines also follow the headings measured in
-        horizontal slices of the hull, :mod:`dancestream.stages.torso_yaw`, which then gate
-        whole-body re-seeds: spins followed on tuning seeds 33/34, but 300-frame validation seed 6
-        got worse, 59.6 -> 50.2 % labels, 20.6 -> 26.4 cm, so off by default), and limbs are
+        (default ``{"inside_weight": 0.02, "yaw_weight": 0.05, "foot_gain": 3.0}``: the model
+        stays inside the hull; the shoulder and hip lines follow the headings measured in
+        horizontal slices of the hull, :mod:`dancestream.stages.torso_yaw`, which also gate
+        whole-body re-seeds: the obi's slice gives the hip line within 1-2 degrees, and on
+        300-frame kimono seed 42 the fitted shoulder / hip headings' mean error goes from 14 / 18
+        to 7 / 2 degrees (off before: validation seed 6 got worse with the session-4 fold); the
+        points below the frame-0 feet slab, bare below the robe, weigh 3 times more
+        (:func:`~dancestream.stages.fitting.foot_weighted`): the cloth a lifted knee pulls
+        forward otherwise drags the standing leg with it), and limbs are
         re-seeded only on what the cloth cannot fake: a hand or a foot seen away from the
         model's, or a centre line outside the hull. Use it with ``skin_model=True`` (the face).
     label_radii : (arm, other)
@@ -312,6 +319,15 @@ class EllipsoidTracker(FoldStage):
         In loose clothes search the two feet below lower slabs too
         (:func:`~dancestream.stages.bare_ends.feet_at_levels`: a low hem or the hull between close
         feet joins them at the frame-0 slab). Default False: seed 33 got worse (73.4 -> 62.4 %).
+    feet_lateral : float
+        In loose clothes the two feet seen below the slab are matched to the shins by their
+        order along the predicted hip line when they lie more than ``feet_lateral`` m apart
+        along it (default 0.05; 0: by distance to the predicted feet, which lets legs that
+        crossed under the robe keep each other's feet: seed 44, frames 24-120, 8.6 -> 5.0 cm).
+    loose_label_core : float
+        In loose clothes the final labels' containment comes from the cores with their radii
+        times ``loose_label_core`` (default 1.0; 0: the frame-0 labelling sections, which hold
+        the T-pose's sleeve bags and the robe; :func:`~dancestream.stages.label_key.core_sections`).
     face_reseed, face_tol : float
         In loose clothes (with a skin model), when the face seen just under the hull's top lies
         more than ``face_tol`` m from the pose's face, re-seed the whole body from it
@@ -381,6 +397,7 @@ class EllipsoidTracker(FoldStage):
             loose_feet=bool(g("loose_feet", False)), loose_skin=bool(g("loose_skin", True)),
             face_reseed=float(g("face_reseed", 0.8)), face_tol=float(g("face_tol", 0.15)),
             face_turn=bool(g("face_turn", False)), face_flip=bool(g("face_flip", False)),
+            loose_label_core=float(g("loose_label_core", 1.0)), feet_lateral=float(g("feet_lateral", 0.05)),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -546,6 +563,8 @@ class EllipsoidTracker(FoldStage):
         cpts, cw, inv = coarse_with_inverse(idx, pts, static.coarse)
         prov_c, _, _ = ft.assign(cpts, W0, o0, m)
         find_feet = be.feet_at_levels if loose and static.loose_feet else ini.feet_observed
+        if loose and not static.loose_feet and static.feet_lateral > 0:  # under a robe: right foot on the right hip's side
+            find_feet = partial(ini.feet_observed, lateral=static.feet_lateral)
         feet = find_feet(pts, idx, m, W0, o0) if static.feet else None
         hull = ht.HullLookup.build(idx, grid, cpts)
         lines = ht.shin_lines(pts, idx, m, W0, o0) if static.feet else None
@@ -582,7 +601,10 @@ class EllipsoidTracker(FoldStage):
         if whole:
             vel["pose/root_velocity"][:] = 0.0
         W, o = m.frames(ang, root)
-        sec = lk.label_sections(m.section, m.core, *static.label_radii) if static.label_radii and not loose else m.section
+        if loose:
+            sec = lk.core_sections(m.core, static.loose_label_core) if static.loose_label_core > 0 else m.section
+        else:
+            sec = lk.label_sections(m.section, m.core, *static.label_radii) if static.label_radii else m.section
         final = lb.key_labels_blocked(pts, inv, cpts, W, o, sec, n_cand=2)
         final = lb.keep_largest(box, final)
         return {
