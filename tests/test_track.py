@@ -634,3 +634,46 @@ def test_feet_follow_the_hip_line_when_the_legs_crossed():
     o2 = o.copy()
     o2[7], o2[9] = [-0.09, 0.0, 0.9], [0.09, 0.0, 0.9]  # hip line across the feet's line: too close along it
     assert np.linalg.norm(ini.feet_observed(pts, idx, m, W, o2, gate=np.inf, lateral=0.05)[8] - true[1]) < 0.01
+
+
+def test_lost_hands_are_found_within_the_arms_reach(phantom_take):
+    """A hand not found near its prediction (its forearm sunk into a sleeve) is found again
+    anywhere within its arm's reach by size and colour, for the limb re-seeds; seen hands are
+    left alone, and the face is not taken for a hand."""
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import labelling as lb
+    from dancestream.stages import lost_hands as lh
+    from dancestream.stages.fitting import apply_update
+    from dancestream.stages.skin import NEAR_PRIOR, SkinModel
+
+    g, mot, frames, _ = phantom_take
+    st = EllipsoidTracker(skin_model=True)
+    _, model, outs = drive(st, _context(g, mot[0], N_FRAMES), frames[:4])
+    m, skm = BodyModel.from_store(model), SkinModel.from_array(model["model/skin_model"])
+    last, fr = outs[-1], frames[3]
+    idx = lb.occupied_voxels(fr["hull/occupancy"])
+    seen = last["pose/skin_position"]
+    assert np.isfinite(seen).all()
+    ang, root = last["pose/joint_angle"], last["pose/joint_position"][0]
+    # the right arm turned 70 degrees down about the body's forward axis: its hand is far from the pose's wrist
+    W, o = m.frames(ang, root)
+    delta = np.zeros((11, 3))
+    delta[2] = W[1][:, 2] * np.deg2rad(70.0)
+    a2, r2 = apply_update(ang, root, W, np.zeros(3), delta)
+    W2, o2 = m.frames(a2, r2)
+    wrist2 = o2[3] + W2[3][:, 0] * m.bone_length[3]
+    assert np.linalg.norm(wrist2 - seen[1]) > 0.25
+    lost = seen.copy()
+    lost[1:] = np.nan  # both hands lost, the face seen
+    kw = dict(prior=NEAR_PRIOR)  # the phantom's flat colours: the model's own prior takes none
+    found = lh.far_hands(m, W2, o2, lost, fr["colour/surface"], fr["colour/rgb"], g, idx, skm, **kw)
+    assert np.isnan(found[0]).all()
+    assert np.linalg.norm(found[1] - seen[1]) < 0.03 and np.linalg.norm(found[2] - seen[2]) < 0.03
+    # seen hands: nothing to find
+    assert np.isnan(lh.far_hands(m, W2, o2, seen, fr["colour/surface"], fr["colour/rgb"], g, idx, skm, **kw)).all()
+    # a hand lost while only the face's region is in reach: not taken for it
+    gone = fr["colour/surface"].copy()
+    for k in (1, 2):
+        near = np.linalg.norm(g.centres(idx) - seen[k], axis=1) < 0.12
+        gone[tuple(idx[near].T)] = False
+    assert np.isnan(lh.far_hands(m, W2, o2, lost, gone, fr["colour/rgb"], g, idx, skm, **kw)[1:]).all()

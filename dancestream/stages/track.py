@@ -44,6 +44,7 @@ from dancestream.stages import hull_terms as ht
 from dancestream.stages import reseed as rs
 from dancestream.stages import init as ini
 from dancestream.stages import label_key as lk
+from dancestream.stages import lost_hands as lh
 from dancestream.stages import labelling as lb
 from dancestream.stages import skin as sk
 from dancestream.stages import torso_yaw as ty
@@ -108,6 +109,7 @@ class TrackerStatic:
     face_tol: float = 0.15  # with face_reseed: the seen face this far (m) from the pose's tells a lost body
     face_flip: bool = False  # with face_reseed: a face seen on another side of the head than the pose's also tells a lost body
     face_turn: bool = False  # with face_reseed: seeds also with the torso turned onto the shoulder heading seen in the hull
+    loose_hands: bool = True  # loose clothes: hands not found near their prediction searched within the arm's reach for the limb re-seeds (lost_hands)
     feet_lateral: float = 0.05  # loose clothes: the two feet seen are matched to the shins by their order along the hip line when this far apart along it (m; 0: by distance)
     loose_label_core: float = 1.0  # loose clothes: final labels' containment from the cores with radii x this (0: the frame-0 labelling sections)
     face_reseed: float = 0.8  # loose clothes: re-seed the body from the face at the hull's top when the pose's face is elsewhere, kept at this share of the pose's score (0: off)
@@ -319,6 +321,12 @@ class EllipsoidTracker(FoldStage):
         In loose clothes search the two feet below lower slabs too
         (:func:`~dancestream.stages.bare_ends.feet_at_levels`: a low hem or the hull between close
         feet joins them at the frame-0 slab). Default False: seed 33 got worse (73.4 -> 62.4 %).
+    loose_hands : bool
+        In loose clothes, hands not found near their prediction are searched within the arm's
+        reach by size and colour (:func:`~dancestream.stages.lost_hands.far_hands`) and given to
+        the loose-limb re-seeds (not to the fit): once a forearm has sunk into its sleeve bag its
+        hand lies beyond the gate and the hand check, and was never taken again (default True;
+        seed 42, frames 165-240: 6.7 -> 4.3 cm).
     feet_lateral : float
         In loose clothes the two feet seen below the slab are matched to the shins by their
         order along the predicted hip line when they lie more than ``feet_lateral`` m apart
@@ -398,6 +406,7 @@ class EllipsoidTracker(FoldStage):
             face_reseed=float(g("face_reseed", 0.8)), face_tol=float(g("face_tol", 0.15)),
             face_turn=bool(g("face_turn", False)), face_flip=bool(g("face_flip", False)),
             loose_label_core=float(g("loose_label_core", 1.0)), feet_lateral=float(g("feet_lateral", 0.05)),
+            loose_hands=bool(g("loose_hands", True)),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -589,7 +598,13 @@ class EllipsoidTracker(FoldStage):
                                                              skin=lambda W, o: skin_agreement(m, W, o, regions), keep=static.face_reseed,
                                                              fine=pts if static.face_turn else None)
         seen = find_feet(pts, idx, m, W0, o0, gate=np.inf) if static.feet and loose else None  # only loose limbs use it
-        ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, anchors, static.fit, **kw,
+        limb_anchors = anchors
+        if loose and static.loose_hands and skm is not None:  # hands lost to a sunk forearm, searched within reach
+            Wl, ol = m.frames(ang, root)
+            found = lh.far_hands(m, Wl, ol, anchors, inputs["colour/surface"], inputs["colour/rgb"], grid, idx, skm)
+            if np.isfinite(found).all(axis=1).any():
+                limb_anchors = np.where(np.isfinite(found), found, anchors)
+        ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, limb_anchors, static.fit, **kw,
                                                     capped=static.limb_capped, veto=static.anchor_veto,
                                                     unexplained_ratio=static.limb_unexplained, sweep=static.limb_sweep,
                                                     feet_seen=seen, loose_ratio=static.loose_ratio)
