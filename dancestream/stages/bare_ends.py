@@ -9,32 +9,12 @@ they separate: :func:`feet_at_levels` tries lower slabs until two blobs appear.
 from __future__ import annotations
 
 import numpy as np
-from scipy import ndimage
 
 from dancestream.model.skeleton import PARTS
-from dancestream.stages import labelling as lb
+from dancestream.stages.init import two_blobs
 
 #: Slab heights tried, as shares of the frame-0 slab's height above the floor (highest first).
 LEVELS: tuple[float, ...] = (1.0, 0.7, 0.45)
-
-
-def two_blobs(pts: np.ndarray, idx: np.ndarray, top: float, min_share: float = 0.25) -> np.ndarray | None:
-    """Centroids ``(2, 3)`` of the two largest 6-connected blobs of the hull voxels below height
-    ``top`` (m), largest first; None unless the second holds at least ``min_share`` of the first."""
-    sel = np.flatnonzero(pts[:, 2] < top)
-    if len(sel) < 40:
-        return None
-    box = lb.Box(idx[sel])
-    comp, n = ndimage.label(box.dense(np.ones(len(sel), bool), dtype=bool))
-    if n < 2:
-        return None
-    c = box.gather(comp)
-    sizes = np.bincount(c, minlength=n + 1)
-    sizes[0] = 0
-    big = np.argsort(sizes, kind="stable")[::-1][:2]
-    if sizes[big[1]] < min_share * sizes[big[0]]:
-        return None
-    return np.array([pts[sel][c == b].mean(axis=0) for b in big])
 
 
 def feet_at_levels(pts: np.ndarray, idx: np.ndarray, model, W: np.ndarray, o: np.ndarray, gate: float = 0.15,

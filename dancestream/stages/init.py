@@ -158,6 +158,26 @@ def foot_anchors0(pts: np.ndarray, labels: np.ndarray, joints: np.ndarray, slab:
     return anc, top
 
 
+def two_blobs(pts: np.ndarray, idx: np.ndarray, top: float, min_share: float = 0.25) -> np.ndarray | None:
+    """Centroids ``(2, 3)`` of the two largest 6-connected blobs of the hull voxels (centres
+    ``pts``, indices ``idx``) below height ``top`` (m), largest first; None for fewer than 40
+    such voxels, or unless the second blob holds at least ``min_share`` of the first."""
+    sel = np.flatnonzero(pts[:, 2] < top)
+    if len(sel) < 40:
+        return None
+    box = lb.Box(idx[sel])
+    comp, n = ndimage.label(box.dense(np.ones(len(sel), bool), dtype=bool))
+    if n < 2:
+        return None
+    c = box.gather(comp)
+    sizes = np.bincount(c, minlength=n + 1)
+    sizes[0] = 0
+    big = np.argsort(sizes)[::-1][:2]
+    if sizes[big[1]] < min_share * sizes[big[0]]:
+        return None
+    return np.array([pts[sel][c == b].mean(axis=0) for b in big])
+
+
 def feet_observed(pts: np.ndarray, idx: np.ndarray, model, W: np.ndarray, o: np.ndarray, gate: float = 0.15,
                   lateral: float = 0.0) -> np.ndarray | None:
     """Centroids ``(11, 3)`` of the two connected blobs of hull voxels below the frame-0 slab
@@ -171,20 +191,9 @@ def feet_observed(pts: np.ndarray, idx: np.ndarray, model, W: np.ndarray, o: np.
     shins = np.flatnonzero(np.isfinite(model.slab_top))
     if len(shins) != 2:
         return None
-    sel = np.flatnonzero(pts[:, 2] < float(np.nanmax(model.slab_top)))
-    if len(sel) < 40:
+    cent = two_blobs(pts, idx, float(np.nanmax(model.slab_top)))
+    if cent is None:
         return None
-    box = lb.Box(idx[sel])
-    comp, n = ndimage.label(box.dense(np.ones(len(sel), bool), dtype=bool))
-    if n < 2:
-        return None
-    c = box.gather(comp)
-    sizes = np.bincount(c, minlength=n + 1)
-    sizes[0] = 0
-    big = np.argsort(sizes)[::-1][:2]
-    if sizes[big[1]] < 0.25 * sizes[big[0]]:
-        return None
-    cent = np.array([pts[sel][c == b].mean(axis=0) for b in big])
     pred = np.array([o[i] + W[i] @ model.foot_anchor[i] for i in shins])
     d = np.linalg.norm(pred[:, None] - cent[None], axis=2)
     if d[0, 0] + d[1, 1] <= d[0, 1] + d[1, 0]:
