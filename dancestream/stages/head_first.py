@@ -22,7 +22,7 @@ from dancestream.model.body import BodyModel
 from dancestream.stages import skin as sk
 from dancestream.stages import torso_yaw as ty
 from dancestream.stages.fitting import apply_update, fit_articulated
-from dancestream.stages.reseed import _body_score
+from dancestream.stages.reseed import body_score
 
 P = 11
 _FACE = 0  # the face's anchor row and part (the Head)
@@ -170,7 +170,7 @@ def reseed_from_face(model: BodyModel, pts: np.ndarray, weight: np.ndarray, angl
     bonus = 0.1 * float(model.core_weight.sum())
 
     def score(a_, r_, inf_):
-        s = _body_score(model, a_, r_, inf_, weight, params, hull)
+        s = body_score(model, a_, r_, inf_, weight, params, hull)
         return s if skin is None else s + bonus * skin(*model.frames(a_, r_))
 
     anchors = np.full((3, 3), np.nan)

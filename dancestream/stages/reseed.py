@@ -359,7 +359,7 @@ def body_lost(model: BodyModel, W: np.ndarray, o: np.ndarray, have: np.ndarray, 
     return hull is not None and bool(outside_share(model, W, o, hull)[[0, 1, 6]].max() > 0.5)
 
 
-def _body_score(model: BodyModel, ang: np.ndarray, rt: np.ndarray, info: dict, weight: np.ndarray, params: FitParams, hull: HullLookup | None) -> float:
+def body_score(model: BodyModel, ang: np.ndarray, rt: np.ndarray, info: dict, weight: np.ndarray, params: FitParams, hull: HullLookup | None) -> float:
     """Weight the cores explain, less the frame-0 weight of the parts lying outside the hull."""
     h = inlier_weight(info["assign"], info["dist"], weight, params.cutoff)
     if hull is None:
@@ -417,7 +417,7 @@ def reseed_body(
     bonus = 0.1 * float(model.core_weight.sum())
 
     def score(a_, r_, inf_):
-        sc = _body_score(model, a_, r_, inf_, weight, params, hull)
+        sc = body_score(model, a_, r_, inf_, weight, params, hull)
         return sc if skin is None else sc + bonus * skin(*model.frames(a_, r_))
 
     s0 = score(angles, root, info)
