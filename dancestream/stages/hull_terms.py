@@ -16,7 +16,7 @@ from scipy.spatial import cKDTree
 from dancestream.model import kinematics as kin
 from dancestream.model import shape as shp
 from dancestream.model.body import BodyModel
-from dancestream.stages.labelling import voxel_components
+from dancestream.stages.labelling import two_largest_below
 
 P = 11
 
@@ -76,16 +76,8 @@ def shin_lines(pts: np.ndarray, idx: np.ndarray, model: BodyModel, W: np.ndarray
     def two_blobs(h: float, min_points: int = 40):
         """The hull points below ``z0 + h`` if they form two blobs of similar size (with each
         point's component and the two largest components), else None."""
-        sel = np.flatnonzero(pts[:, 2] < z0 + h)
-        if len(sel) < min_points:
-            return None
-        c, n = voxel_components(np.take(idx, sel, axis=0))
-        if n < 2:
-            return None
-        sizes = np.bincount(c, minlength=n + 1)
-        sizes[0] = 0
-        big = np.argsort(sizes)[::-1][:2]
-        return None if sizes[big[1]] < 0.25 * sizes[big[0]] else (sel, c, big, h)
+        blobs = two_largest_below(pts, idx, z0 + h, min_points)
+        return None if blobs is None else (*blobs, h)
 
     hmax = min(top, knee - z0)
     if hmax <= foot or two_blobs(hmax) is not None:  # bare legs up to the knees: no help needed

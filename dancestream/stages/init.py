@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy import ndimage
 
 from dancestream.model import kinematics as kin
 from dancestream.model import shape as shp
@@ -160,21 +159,13 @@ def foot_anchors0(pts: np.ndarray, labels: np.ndarray, joints: np.ndarray, slab:
 
 def two_blobs(pts: np.ndarray, idx: np.ndarray, top: float, min_share: float = 0.25) -> np.ndarray | None:
     """Centroids ``(2, 3)`` of the two largest 6-connected blobs of the hull voxels (centres
-    ``pts``, indices ``idx``) below height ``top`` (m), largest first; None for fewer than 40
-    such voxels, or unless the second blob holds at least ``min_share`` of the first."""
-    sel = np.flatnonzero(pts[:, 2] < top)
-    if len(sel) < 40:
+    ``pts``, indices ``idx``) below height ``top`` (m), largest first; None as
+    :func:`~dancestream.stages.labelling.two_largest_below` (under 40 voxels, or the second
+    blob under ``min_share`` of the first)."""
+    blobs = lb.two_largest_below(pts, idx, top, min_share=min_share)
+    if blobs is None:
         return None
-    box = lb.Box(idx[sel])
-    comp, n = ndimage.label(box.dense(np.ones(len(sel), bool), dtype=bool))
-    if n < 2:
-        return None
-    c = box.gather(comp)
-    sizes = np.bincount(c, minlength=n + 1)
-    sizes[0] = 0
-    big = np.argsort(sizes)[::-1][:2]
-    if sizes[big[1]] < min_share * sizes[big[0]]:
-        return None
+    sel, c, big = blobs
     return np.array([pts[sel][c == b].mean(axis=0) for b in big])
 
 

@@ -91,6 +91,26 @@ def voxel_components(loc: np.ndarray) -> tuple[np.ndarray | None, int]:
     return (np.take(comp.reshape(-1), flat) if n > 1 else None), int(n)
 
 
+def two_largest_below(pts: np.ndarray, idx: np.ndarray, top: float, min_points: int = 40,
+                      min_share: float = 0.25) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The hull voxels (centres ``pts``, indices ``idx``) below height ``top`` (m) when they form
+    two 6-connected blobs of similar size: their rows ``sel``, each one's component ``comp``
+    and the two largest components ``big`` (largest first); None for fewer than ``min_points``
+    voxels, a single blob, or a second blob under ``min_share`` of the first."""
+    sel = np.flatnonzero(pts[:, 2] < top)
+    if len(sel) < min_points:
+        return None
+    comp, n = voxel_components(np.take(idx, sel, axis=0))
+    if n < 2:
+        return None
+    sizes = np.bincount(comp, minlength=n + 1)
+    sizes[0] = 0
+    big = np.argsort(sizes)[::-1][:2]
+    if sizes[big[1]] < min_share * sizes[big[0]]:
+        return None
+    return sel, comp, big
+
+
 def keep_largest(box: Box, labels: np.ndarray, fixed: np.ndarray | None = None) -> np.ndarray:
     """Constraint (1): each part keeps its largest 6-connected piece; the other voxels take the
     nearest connected label (:func:`grow_into`); voxels unreachable keep the nearest label."""
