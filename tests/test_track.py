@@ -748,3 +748,49 @@ def test_lost_hands_are_found_within_the_arms_reach(phantom_take):
         near = np.linalg.norm(g.centres(idx) - seen[k], axis=1) < 0.12
         gone[tuple(idx[near].T)] = False
     assert np.isnan(lh.far_hands(m, W2, o2, lost, gone, fr["colour/rgb"], g, idx, skm, **kw)[1:]).all()
+
+
+def test_knee_folded_backwards_under_a_robe_is_turned_to_the_front(tracked3):
+    """A thigh twisted half round about its bone (invisible under a robe) carries the knee's
+    hinge with it: a positive flexion then puts the knee behind the hip-ankle line.
+    ``knee_side.fold_knees_forward`` turns it about that line to straight in front, keeps hip,
+    ankle and bone lengths, leaves the shin a pure positive hinge, and leaves legs whose knees
+    are in front alone (bit-identical)."""
+    from scipy.spatial.transform import Rotation
+
+    from dancestream.model.body import BodyModel
+    from dancestream.model import kinematics as kin
+    from dancestream.stages import knee_side as ks
+
+    _, _, model, last = tracked3
+    m = BodyModel.from_store(model)
+    ang, root = np.array(last["pose/joint_angle"]), np.array(last["pose/joint_position"][0])
+    lt, ls = ks.LEGS[1]
+    # the left knee bent forward by 1 rad: in front of its line, left alone
+    bent = ang.copy()
+    bent[ls] = [0.0, 1.0, 0.0]
+    W, o = m.frames(bent, root)
+    assert ks.knee_bends(W, o, m.bone_length)[1] > 0.1
+    same, folded = ks.fold_knees_forward(m, bent, root, 0.02)
+    assert not folded.any() and np.array_equal(same, bent)
+    # the same flexion on a thigh twisted half round: the knee behind the line
+    back = bent.copy()
+    back[lt] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(bent[lt]) @ Rotation.from_rotvec([np.pi, 0.0, 0.0]).as_matrix())
+    W, o = m.frames(back, root)
+    j_back = m.joints(back, root)
+    assert ks.knee_bends(W, o, m.bone_length)[1] < -0.1
+    fixed, folded = ks.fold_knees_forward(m, back, root, 0.02)
+    assert folded[[lt, ls]].all() and folded.sum() == 2
+    W2, o2 = m.frames(fixed, root)
+    j = m.joints(fixed, root)
+    knee, hip, ankle = (JOINTS.index(n) for n in ("l_knee", "l_hip", "l_ankle"))
+    assert np.allclose(j[[hip, ankle]], j_back[[hip, ankle]], atol=1e-9)
+    assert np.linalg.norm(j[knee] - j_back[knee]) > 0.1
+    assert np.allclose(np.delete(j, knee, axis=0), np.delete(j_back, knee, axis=0), atol=1e-9)  # nothing else moved
+    assert np.isclose(ks.knee_bends(W2, o2, m.bone_length)[1], -ks.knee_bends(W, o, m.bone_length)[1], atol=0.02)
+    assert np.allclose(fixed[ls][[0, 2]], 0.0, atol=1e-9) and fixed[ls][1] > 0.5  # a pure forward hinge
+    # in front of the line means the body's forward: the same side as the bent knee's
+    Wb, ob = m.frames(bent, root)
+    jb = m.joints(bent, root)
+    fwd = kin.body_forward(jb)
+    assert (j[knee] - j[hip]) @ fwd > 0 and (jb[knee] - jb[hip]) @ fwd > 0 and (j_back[knee] - j_back[hip]) @ fwd < (j[knee] - j[hip]) @ fwd

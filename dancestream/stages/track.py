@@ -45,6 +45,7 @@ from dancestream.stages import hull_terms as ht
 from dancestream.stages import reseed as rs
 from dancestream.stages import init as ini
 from dancestream.stages import label_key as lk
+from dancestream.stages import knee_side as ks
 from dancestream.stages import lost_hands as lh
 from dancestream.stages import labelling as lb
 from dancestream.stages import skin as sk
@@ -121,6 +122,7 @@ class TrackerStatic:
     feet_lateral: float = 0.05  # loose clothes: the two feet seen are matched to the shins by their order along the hip line when this far apart along it (m; 0: by distance)
     loose_label_core: float = 1.0  # loose clothes: final labels' containment from the cores with radii x this (0: the frame-0 labelling sections)
     face_reseed: float = 0.8  # loose clothes: re-seed the body from the face at the hull's top when the pose's face is elsewhere, kept at this share of the pose's score (0: off)
+    knee_fold: float = 0.02  # loose clothes: a knee this far (m) behind its hip-ankle line is turned to the front of it (knee_side); negative: off
 
 
 #: Loose-clothes mode (see ``EllipsoidTracker``): section/core width ratio, fit overrides, torso velocity.
@@ -351,6 +353,12 @@ class EllipsoidTracker(FoldStage):
         the loose-limb re-seeds (not to the fit): once a forearm has sunk into its sleeve bag its
         hand lies beyond the gate and the hand check, and was never taken again (default True;
         seed 42, frames 165-240: 6.7 -> 4.3 cm).
+    knee_fold : float
+        In loose clothes a knee lying more than ``knee_fold`` m behind its hip-ankle line (a
+        thigh twisted half round under the robe carries the knee's hinge with it) is turned
+        about that line to straight in front of it, the thigh's twist rebuilt
+        (:func:`~dancestream.stages.knee_side.fold_knees_forward`; default 0.02; negative: off;
+        kimono 46: the left knee behind its line in 75 % of the frames, mean knee error 18 cm).
     feet_lateral : float
         In loose clothes the two feet seen below the slab are matched to the shins by their
         order along the predicted hip line when they lie more than ``feet_lateral`` m apart
@@ -431,7 +439,7 @@ class EllipsoidTracker(FoldStage):
             face_turn=bool(g("face_turn", False)), face_flip=bool(g("face_flip", False)),
             hand_reseed=tuple(float(v) for v in g("hand_reseed", HAND_RESEED)),
             loose_label_core=float(g("loose_label_core", 1.0)), feet_lateral=float(g("feet_lateral", 0.05)),
-            loose_hands=bool(g("loose_hands", True)),
+            loose_hands=bool(g("loose_hands", True)), knee_fold=float(g("knee_fold", 0.02)),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -643,9 +651,14 @@ class EllipsoidTracker(FoldStage):
         for k in np.flatnonzero(lost >= 0):  # a found hand whose arm was re-seeded onto it is seen
             if reseeded[ANCHOR_PART[k]] and not np.all(np.isfinite(anchors[k])):
                 anchors[k], skin_size[k] = regions.centroid[lost[k]], regions.size[lost[k]]
+        folded = None
+        if loose and static.knee_fold >= 0:  # a thigh turned half round under the robe folds its knee backwards
+            ang, folded = ks.fold_knees_forward(m, ang, root, static.knee_fold)
         if whole:
             reseeded[:] = 1
         vel = velocities(ang1, root1, ang, root)
+        if folded is not None:  # a fold is a jump, not motion
+            vel["pose/angle_velocity"][folded] = 0.0
         # a re-seed is a jump, not motion: it must not be extrapolated into the next frame
         vel["pose/angle_velocity"][reseeded > 0] = 0.0
         if whole:
