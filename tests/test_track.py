@@ -794,3 +794,37 @@ def test_knee_folded_backwards_under_a_robe_is_turned_to_the_front(tracked3):
     jb = m.joints(bent, root)
     fwd = kin.body_forward(jb)
     assert (j[knee] - j[hip]) @ fwd > 0 and (jb[knee] - jb[hip]) @ fwd > 0 and (j_back[knee] - j_back[hip]) @ fwd < (j[knee] - j[hip]) @ fwd
+
+
+def test_loose_step_folds_a_backward_knee_forward(phantom_take, tracked3):
+    """A tracker in loose clothes stepping from a pose whose left thigh is twisted half round
+    (its bent knee behind the hip-ankle line) returns the knee in front of the line; with
+    ``knee_fold`` off the fit keeps it behind (the knee limit works in the twisted thigh's frame)."""
+    from scipy.spatial.transform import Rotation
+
+    from dancestream.model import kinematics as kin
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import knee_side as ks
+
+    g, mot, frames, _ = phantom_take
+    ctx = _context(g, mot[0], N_FRAMES)
+    _, _, model, last = tracked3
+    m = BodyModel.from_store(model)
+    lt, ls = ks.LEGS[1]
+    prev = dict(last)
+    a = prev["pose/joint_angle"].copy()
+    a[lt] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(a[lt]) @ Rotation.from_rotvec([np.pi, 0.0, 0.0]).as_matrix())
+    a[ls] = [0.0, 1.0, 0.0]
+    prev["pose/joint_angle"] = a
+    prev["pose/angle_velocity"] = np.zeros_like(prev["pose/angle_velocity"])
+    W, o = m.frames(a, prev["pose/joint_position"][0])
+    assert ks.knee_bends(W, o, m.bone_length)[1] < -0.1
+
+    def left_bend(**kw):
+        st = EllipsoidTracker(loose_ratio=0.5, **kw)  # every limb taken as loosely clothed
+        out = st.step(st.setup(ctx), model, prev, frames[3])
+        W2, o2 = m.frames(out["pose/joint_angle"], out["pose/joint_position"][0])
+        return ks.knee_bends(W2, o2, m.bone_length)[1]
+
+    assert left_bend(knee_fold=-1.0) < -0.02
+    assert left_bend() > 0.02
