@@ -13,7 +13,8 @@ anchors (face point, hand-to-wrist distance) gated around the prediction and sco
 colour, a hand's region only at its arm's end and only where a fit without the hands puts it
 (:mod:`~dancestream.stages.hand_check`); the feet seen near the floor anchor the shins, and under a robe the lower legs seen
 below its hem give each shin a line (:func:`~dancestream.stages.hull_terms.shin_lines`); the knees
-bend forward only. Limbs whose fit degrades are re-seeded
+bend forward only (under a robe, where a thigh's twist is unseen, a knee left behind its
+hip-ankle line is turned to the front: :mod:`~dancestream.stages.knee_side`). Limbs whose fit degrades are re-seeded
 (:func:`~dancestream.stages.reseed.reseed_limbs`; in plain clothes also an arm whose hand is seen
 again far from the prediction, :func:`~dancestream.stages.hand_check.lost_hands`); when the body is lost (little of the hull
 explained, head lost, or head/body/waist outside the hull) it is re-seeded from the hull and
