@@ -790,7 +790,6 @@ def test_knee_folded_backwards_under_a_robe_is_turned_to_the_front(tracked3):
     assert np.isclose(ks.knee_bends(W2, o2, m.bone_length)[1], -ks.knee_bends(W, o, m.bone_length)[1], atol=0.02)
     assert np.allclose(fixed[ls][[0, 2]], 0.0, atol=1e-9) and fixed[ls][1] > 0.5  # a pure forward hinge
     # in front of the line means the body's forward: the same side as the bent knee's
-    Wb, ob = m.frames(bent, root)
     jb = m.joints(bent, root)
     fwd = kin.body_forward(jb)
     assert (j[knee] - j[hip]) @ fwd > 0 and (jb[knee] - jb[hip]) @ fwd > 0 and (j_back[knee] - j_back[hip]) @ fwd < (j[knee] - j[hip]) @ fwd
