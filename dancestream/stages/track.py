@@ -359,7 +359,11 @@ class EllipsoidTracker(FoldStage):
         thigh twisted half round under the robe carries the knee's hinge with it) is turned
         about that line to straight in front of it, the thigh's twist rebuilt
         (:func:`~dancestream.stages.knee_side.fold_knees_forward`; default 0.02; negative: off;
-        kimono 46: the left knee behind its line in 75 % of the frames, mean knee error 18 cm).
+        kimono 46: the left knee behind its line in 75 % of the frames, knees' mean error
+        18.0 -> 6.2 cm; failing frames with a knee behind its line, main -> this, tuning k42 /
+        k44 / k46 5 / 12 / 225 -> 0, validation k48 / k50 27 / 1 -> 0. The takes' scores move
+        both ways, mostly by where lost tracks diverge: MPJPE k42 4.86 -> 5.03, k44 15.8 ->
+        15.8, k46 8.54 -> 6.72, k48 13.3 -> 14.9 (lost from frame 9 either way), k50 5.47 -> 5.20 cm).
     feet_lateral : float
         In loose clothes the two feet seen below the slab are matched to the shins by their
         order along the predicted hip line when they lie more than ``feet_lateral`` m apart
