@@ -13,7 +13,8 @@ anchors (face point, hand-to-wrist distance) gated around the prediction and sco
 colour, a hand's region only at its arm's end and only where a fit without the hands puts it
 (:mod:`~dancestream.stages.hand_check`); the feet seen near the floor anchor the shins, and under a robe the lower legs seen
 below its hem give each shin a line (:func:`~dancestream.stages.hull_terms.shin_lines`); the knees
-bend forward only. Limbs whose fit degrades are re-seeded
+bend forward only (under a robe, where a thigh's twist is unseen, a knee left behind its
+hip-ankle line is turned to the front: :mod:`~dancestream.stages.knee_side`). Limbs whose fit degrades are re-seeded
 (:func:`~dancestream.stages.reseed.reseed_limbs`; in plain clothes also an arm whose hand is seen
 again far from the prediction, :func:`~dancestream.stages.hand_check.lost_hands`); when the body is lost (little of the hull
 explained, head lost, or head/body/waist outside the hull) it is re-seeded from the hull and
@@ -45,6 +46,7 @@ from dancestream.stages import hull_terms as ht
 from dancestream.stages import reseed as rs
 from dancestream.stages import init as ini
 from dancestream.stages import label_key as lk
+from dancestream.stages import knee_side as ks
 from dancestream.stages import lost_hands as lh
 from dancestream.stages import labelling as lb
 from dancestream.stages import skin as sk
@@ -121,6 +123,7 @@ class TrackerStatic:
     feet_lateral: float = 0.05  # loose clothes: the two feet seen are matched to the shins by their order along the hip line when this far apart along it (m; 0: by distance)
     loose_label_core: float = 1.0  # loose clothes: final labels' containment from the cores with radii x this (0: the frame-0 labelling sections)
     face_reseed: float = 0.8  # loose clothes: re-seed the body from the face at the hull's top when the pose's face is elsewhere, kept at this share of the pose's score (0: off)
+    knee_fold: float = 0.02  # loose clothes: a knee this far (m) behind its hip-ankle line is turned to the front of it (knee_side); negative: off
 
 
 #: Loose-clothes mode (see ``EllipsoidTracker``): section/core width ratio, fit overrides, torso velocity.
@@ -351,6 +354,16 @@ class EllipsoidTracker(FoldStage):
         the loose-limb re-seeds (not to the fit): once a forearm has sunk into its sleeve bag its
         hand lies beyond the gate and the hand check, and was never taken again (default True;
         seed 42, frames 165-240: 6.7 -> 4.3 cm).
+    knee_fold : float
+        In loose clothes a knee lying more than ``knee_fold`` m behind its hip-ankle line (a
+        thigh twisted half round under the robe carries the knee's hinge with it) is turned
+        about that line to straight in front of it, the thigh's twist rebuilt
+        (:func:`~dancestream.stages.knee_side.fold_knees_forward`; default 0.02; negative: off;
+        kimono 46: the left knee behind its line in 75 % of the frames, knees' mean error
+        18.0 -> 6.2 cm; failing frames with a knee behind its line, main -> this, tuning k42 /
+        k44 / k46 5 / 12 / 225 -> 0, validation k48 / k50 27 / 1 -> 0. The takes' scores move
+        both ways, mostly by where lost tracks diverge: MPJPE k42 4.86 -> 5.03, k44 15.8 ->
+        15.8, k46 8.54 -> 6.72, k48 13.3 -> 14.9 (lost from frame 9 either way), k50 5.47 -> 5.20 cm).
     feet_lateral : float
         In loose clothes the two feet seen below the slab are matched to the shins by their
         order along the predicted hip line when they lie more than ``feet_lateral`` m apart
@@ -431,7 +444,7 @@ class EllipsoidTracker(FoldStage):
             face_turn=bool(g("face_turn", False)), face_flip=bool(g("face_flip", False)),
             hand_reseed=tuple(float(v) for v in g("hand_reseed", HAND_RESEED)),
             loose_label_core=float(g("loose_label_core", 1.0)), feet_lateral=float(g("feet_lateral", 0.05)),
-            loose_hands=bool(g("loose_hands", True)),
+            loose_hands=bool(g("loose_hands", True)), knee_fold=float(g("knee_fold", 0.02)),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -643,9 +656,14 @@ class EllipsoidTracker(FoldStage):
         for k in np.flatnonzero(lost >= 0):  # a found hand whose arm was re-seeded onto it is seen
             if reseeded[ANCHOR_PART[k]] and not np.all(np.isfinite(anchors[k])):
                 anchors[k], skin_size[k] = regions.centroid[lost[k]], regions.size[lost[k]]
+        folded = None
+        if loose and static.knee_fold >= 0:  # a thigh turned half round under the robe folds its knee backwards
+            ang, folded = ks.fold_knees_forward(m, ang, root, static.knee_fold)
         if whole:
             reseeded[:] = 1
         vel = velocities(ang1, root1, ang, root)
+        if folded is not None:  # a fold is a jump, not motion
+            vel["pose/angle_velocity"][folded] = 0.0
         # a re-seed is a jump, not motion: it must not be extrapolated into the next frame
         vel["pose/angle_velocity"][reseeded > 0] = 0.0
         if whole:
