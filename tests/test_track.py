@@ -1,6 +1,8 @@
 """The fold stage: published and recovering variants driven frame by frame as the engine does."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -748,3 +750,29 @@ def test_lost_hands_are_found_within_the_arms_reach(phantom_take):
         near = np.linalg.norm(g.centres(idx) - seen[k], axis=1) < 0.12
         gone[tuple(idx[near].T)] = False
     assert np.isnan(lh.far_hands(m, W2, o2, lost, gone, fr["colour/rgb"], g, idx, skm, **kw)[1:]).all()
+
+
+def test_plain_prediction_keeps_up_with_a_spin(phantom_take):
+    """In plain clothes the torso's prediction carries at least 3/4 of its last turn (a spin
+    with the arms on the chest is followed mostly by its momentum); the limbs keep ``velocity``
+    and loose clothes their own ``loose_velocity``."""
+    from dancestream.model import kinematics as kin
+    from dancestream.stages import track as tk
+
+    g, mot, _, _ = phantom_take
+    static = EllipsoidTracker().setup(_context(g, mot[0], N_FRAMES))
+    turn = np.zeros((11, 3))
+    turn[:, 2] = 0.1  # every joint turned 0.1 rad about z in the last frame
+    prev = {"pose/joint_angle": np.zeros((11, 3)), "pose/joint_position": np.zeros((16, 3)),
+            "pose/angle_velocity": turn, "pose/root_velocity": np.array([0.02, 0.0, 0.0])}
+    ang0, root0 = tk.predict_pose(tk.plain_static(static), prev)
+    carried = np.linalg.norm(ang0, axis=1) / 0.1
+    trunk = [0, 1, 6]  # Head, Body, Waist
+    assert np.all(carried[trunk] >= 0.75) and np.all(carried[trunk] <= 1.0)
+    limbs = [i for i in range(11) if i not in trunk]
+    assert np.allclose(carried[limbs], static.velocity)
+    assert 0.015 <= root0[0] <= 0.02
+    # off: the torso is damped like the limbs
+    ang_off, _ = tk.predict_pose(tk.plain_static(replace(static, plain_velocity=None)), prev)
+    assert np.allclose(np.linalg.norm(ang_off, axis=1) / 0.1, static.velocity)
+    assert np.allclose(kin.rotvec_to_matrix(ang0)[trunk, 2, 2], 1.0)  # still a turn about z

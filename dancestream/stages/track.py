@@ -79,6 +79,9 @@ HAND_TRUST = 0.02
 HAND_RESEED = (3.0, 35.0)
 #: Fit overrides in plain clothes (not loose): hull points deep in the torso's core are not the arms'.
 PLAIN_FIT = {"torso_guard": 1.0}
+#: Damping of the torso's prediction in plain clothes (not loose): a spin with the arms held on
+#: the chest leaves the torso's heading weakly seen, and 0.6 let it lag (see ``plain_velocity``).
+PLAIN_VELOCITY = 0.8
 
 @dataclass
 class TrackerStatic:
@@ -104,6 +107,8 @@ class TrackerStatic:
     velocity_torso: float | None = None  # damping of the head's, body's and waist's prediction (None: velocity)
     loose_fit: dict | None = None  # FitParams overrides for takes in loose clothes
     plain_fit: dict | None = None  # FitParams overrides for takes in plain clothes (not loose)
+    plain_velocity: float | None = None  # velocity_torso for takes in plain clothes (not loose); None: velocity_torso
+    plain_capped: bool = False  # plain clothes (not loose): limb re-seeds scored as with limb_capped
     loose_velocity: float | None = None  # velocity_torso for takes in loose clothes
     hand_check: float = HAND_CHECK  # > 0: hand anchors kept only within this of the hands of a fit without them (m)
     hand_gate: tuple = HAND_GATE  # (neck, elbow, reach) of hand_check.hand_allowed; (): off
@@ -311,6 +316,16 @@ class EllipsoidTracker(FoldStage):
     velocity_torso : float, optional
         Damping of the head's, body's and waist's (and the root's) prediction; default
         ``velocity``.
+    plain_velocity : float, optional
+        ``velocity_torso`` in plain clothes (not loose; default 0.8, None: ``velocity_torso``).
+        A spin with the arms held on the chest leaves the torso's heading weakly seen in the
+        hull (the arms round it off); with 0.6 the prediction lags the turn by 40 % per frame,
+        the fit follows only part of it and the folded arms drift 11-19 cm (p41 f111-135).
+        300-frame plain tuning takes, failure frames 0.6 -> 0.8: see the commit message.
+    plain_capped : bool
+        In plain clothes (not loose) score limb re-seeds as with ``limb_capped`` (default
+        True): uncapped, a forearm folded back onto its upper arm and swallowing its points
+        out-scored the good fit of an arm whose hand was briefly unseen (p47 f202, 36 cm).
     loose_ratio : float
         Loose-clothes mode when a limb's frame-0 labelling section (all its voxels, garment
         included) is more than ``loose_ratio`` (default 1.6; 0: never) times wider than its core
@@ -421,6 +436,8 @@ class EllipsoidTracker(FoldStage):
             loose_ratio=float(g("loose_ratio", LOOSE_RATIO)),
             velocity_torso=None if g("velocity_torso") is None else float(g("velocity_torso")),
             loose_fit=dict(g("loose_fit", LOOSE_FIT)), plain_fit=dict(g("plain_fit", PLAIN_FIT)), loose_velocity=float(g("loose_velocity", LOOSE_VELOCITY)),
+            plain_velocity=None if g("plain_velocity", PLAIN_VELOCITY) is None else float(g("plain_velocity", PLAIN_VELOCITY)),
+            plain_capped=bool(g("plain_capped", True)),
             hand_check=float(g("hand_check", HAND_CHECK)), hand_refit=int(g("hand_refit", 0)),
             hand_trust=float(g("hand_trust", HAND_TRUST)),
             hand_gate=tuple(float(v) for v in g("hand_gate", HAND_GATE)),
@@ -541,19 +558,15 @@ class EllipsoidTracker(FoldStage):
             # are cloth, so follow turns with less damping and keep the model inside the hull
             static = replace(static, fit=replace(static.fit, **(static.loose_fit or {})),
                              velocity_torso=static.velocity_torso if static.loose_velocity is None else static.loose_velocity)
-        elif static.plain_fit:  # plain clothes: an arm held against the torso must not swallow it
-            static = replace(static, fit=replace(static.fit, **static.plain_fit))
+        else:
+            static = plain_static(static)
         grid = static.grid
         idx, pts = _frame_inputs(grid, inputs)
         box = lb.Box(idx)
         ang1 = np.asarray(prev["pose/joint_angle"], dtype=np.float64)
         root1 = np.asarray(prev["pose/joint_position"], dtype=np.float64)[0]
         # constant-velocity prediction (damped): the fit starts there and its prior is centred there
-        k = np.full((P, 1), static.velocity)
-        kt = static.velocity if static.velocity_torso is None else static.velocity_torso
-        k[list(_TRUNK)] = kt
-        ang0 = kin.matrix_to_rotvec(kin.rotvec_to_matrix(ang1) @ kin.rotvec_to_matrix(k * np.asarray(prev["pose/angle_velocity"])))
-        root0 = root1 + kt * np.asarray(prev["pose/root_velocity"])
+        ang0, root0 = predict_pose(static, prev)
         W0, o0 = m.frames(ang0, root0)
         yaw = None
         if static.fit.yaw_weight > 0:  # the torso's heading seen in the hull (loose clothes)
@@ -668,6 +681,35 @@ class EllipsoidTracker(FoldStage):
             "pose/reseeded": reseeded,
             **vel,
         }
+
+
+def plain_static(static: TrackerStatic) -> TrackerStatic:
+    """The settings of a frame in plain clothes (not loose): ``plain_fit`` overrides the fit
+    (an arm held against the torso must not swallow it), ``plain_velocity``, when set, is the
+    torso's damping (``velocity_torso``) and ``plain_capped`` scores limb re-seeds capped
+    (``limb_capped``)."""
+    if static.plain_fit:
+        static = replace(static, fit=replace(static.fit, **static.plain_fit))
+    if static.plain_velocity is not None:
+        static = replace(static, velocity_torso=static.plain_velocity)
+    if static.plain_capped:
+        static = replace(static, limb_capped=True)
+    return static
+
+
+def predict_pose(static: TrackerStatic, prev: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Damped constant-velocity prediction ``(angles (11, 3), root (3,))`` from the previous
+    frame's outputs: each joint turns on by ``static.velocity`` times its last rotation, the
+    head, body and waist (and the root's motion) by ``static.velocity_torso`` (default
+    ``velocity``)."""
+    ang1 = np.asarray(prev["pose/joint_angle"], dtype=np.float64)
+    root1 = np.asarray(prev["pose/joint_position"], dtype=np.float64)[0]
+    k = np.full((P, 1), static.velocity)
+    kt = static.velocity if static.velocity_torso is None else static.velocity_torso
+    k[list(_TRUNK)] = kt
+    ang0 = kin.matrix_to_rotvec(kin.rotvec_to_matrix(ang1) @ kin.rotvec_to_matrix(k * np.asarray(prev["pose/angle_velocity"])))
+    root0 = root1 + kt * np.asarray(prev["pose/root_velocity"])
+    return ang0, root0
 
 
 def fit_checking_hands(m: BodyModel, cpts: np.ndarray, cw: np.ndarray, ang0: np.ndarray, root0: np.ndarray, anchors: np.ndarray,
