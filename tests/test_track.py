@@ -776,3 +776,33 @@ def test_plain_prediction_keeps_up_with_a_spin(phantom_take):
     ang_off, _ = tk.predict_pose(tk.plain_static(replace(static, plain_velocity=None)), prev)
     assert np.allclose(np.linalg.norm(ang_off, axis=1) / 0.1, static.velocity)
     assert np.allclose(kin.rotvec_to_matrix(ang0)[trunk, 2, 2], 1.0)  # still a turn about z
+
+
+def test_frame0_speckles_are_no_hand_model(phantom_take):
+    """A frame-0 skin region below ``hand_min`` voxels is not taken for a hand in plain clothes
+    (the face is kept), and the hand model is then empty."""
+    from dancestream.stages import init as ini
+    from dancestream.stages import labelling as lb
+    from dancestream.stages import skin as sk
+    from dancestream.stages.track import frame0_anchors
+
+    g, mot, frames, _ = phantom_take
+    idx = lb.occupied_voxels(np.asarray(frames[0]["hull/occupancy"], dtype=bool))
+    pts = g.centres(idx)
+    regions = sk.skin_regions(frames[0]["colour/surface"], frames[0]["colour/rgb"], g, occupied=idx)
+    labels, _ = ini.label_frame0(idx, pts, mot[0])
+    pick = frame0_anchors(regions, idx, labels, g, mot[0])
+    assert np.all(pick >= 0)
+    hands = regions.size[pick[1:]]
+    floor = float(hands.min()) + 1.0  # just above the smaller hand
+    pick2 = frame0_anchors(regions, idx, labels, g, mot[0], min_hand=floor)
+    assert pick2[0] == pick[0]  # the face whatever its size
+    small = 1 + int(np.argmin(hands))
+    assert pick2[small] == -1 and pick2[3 - small] == pick[3 - small]
+    # through the tracker: the floor in voxels at 1 cm, scaled to the grid's voxel
+    ctx = _context(g, mot[0], N_FRAMES)
+    st = EllipsoidTracker(hand_min=floor * (g.voxel / 0.01) ** 2)
+    model, out = st.init(st.setup(ctx), frames[0])
+    part = (3, 5)[small - 1]  # the hand's forearm
+    assert model["model/skin_size"][part] == 0 and out["pose/skin_size"][small] == 0
+    assert model["model/skin_size"][(3, 5)[2 - small]] > 0

@@ -77,6 +77,9 @@ HAND_CHECK = 0.05
 HAND_TRUST = 0.02
 #: Lost hands (plain clothes): (size ratio, RGB distance) of hand_check.lost_hands.
 HAND_RESEED = (3.0, 35.0)
+#: Plain clothes: smallest frame-0 skin region (voxels at 1 cm) taken for a hand model; plain
+#: tuning takes' frame-0 hands have 58-407 voxels, a 16-voxel speckle once made p43's.
+HAND_MIN = 30.0
 #: Fit overrides in plain clothes (not loose): hull points deep in the torso's core are not the arms'.
 PLAIN_FIT = {"torso_guard": 1.0}
 #: Damping of the torso's prediction in plain clothes (not loose): a spin with the arms held on
@@ -109,6 +112,7 @@ class TrackerStatic:
     plain_fit: dict | None = None  # FitParams overrides for takes in plain clothes (not loose)
     plain_velocity: float | None = None  # velocity_torso for takes in plain clothes (not loose); None: velocity_torso
     plain_capped: bool = False  # plain clothes (not loose): limb re-seeds scored as with limb_capped
+    hand_min: float = 0.0  # plain clothes (not loose): frame-0 skin regions below this many voxels (at 1 cm) are no hand model
     loose_velocity: float | None = None  # velocity_torso for takes in loose clothes
     hand_check: float = HAND_CHECK  # > 0: hand anchors kept only within this of the hands of a fit without them (m)
     hand_gate: tuple = HAND_GATE  # (neck, elbow, reach) of hand_check.hand_allowed; (): off
@@ -211,9 +215,11 @@ def skin_agreement(model: BodyModel, W: np.ndarray, o: np.ndarray, regions: sk.S
     return hit / n if n else 0.0
 
 
-def frame0_anchors(regions: sk.SkinRegions, idx: np.ndarray, labels: np.ndarray, grid, joints: np.ndarray) -> np.ndarray:
+def frame0_anchors(regions: sk.SkinRegions, idx: np.ndarray, labels: np.ndarray, grid, joints: np.ndarray, min_hand: float = 0.0) -> np.ndarray:
     """Region index of each anchor at frame 0: the largest skin region mostly labelled with the
-    anchor's part, nearest the head centre (face) or the wrist (hands); -1 when none."""
+    anchor's part, nearest the head centre (face) or the wrist (hands); -1 when none. Regions
+    of fewer than ``min_hand`` voxels are not taken for a hand (a speckle made a hand model
+    that later took other speckles for the hand)."""
     out = np.full(len(ANCHORS), -1, dtype=np.int64)
     if len(regions.size) == 0:
         return out
@@ -232,7 +238,7 @@ def frame0_anchors(regions: sk.SkinRegions, idx: np.ndarray, labels: np.ndarray,
             pos = np.minimum(np.searchsorted(flat[order], f), len(order) - 1)
             hit = flat[order][pos] == f
             lab = labels[order][pos[hit]]
-            if len(lab) == 0 or np.mean(lab == ANCHOR_PART[k] + 1) < 0.5:
+            if len(lab) == 0 or np.mean(lab == ANCHOR_PART[k] + 1) < 0.5 or (k > 0 and regions.size[r] < min_hand):
                 continue
             d = np.linalg.norm(regions.centroid[r] - ref[a])
             if d < best_d and d < 0.25 and r not in out:
@@ -322,6 +328,12 @@ class EllipsoidTracker(FoldStage):
         hull (the arms round it off); with 0.6 the prediction lags the turn by 40 % per frame,
         the fit follows only part of it and the folded arms drift 11-19 cm (p41 f111-135).
         300-frame plain tuning takes, failure frames 0.6 -> 0.8: see the commit message.
+    hand_min : float
+        In plain clothes (not loose) a frame-0 skin region of fewer than ``hand_min`` voxels
+        (at 1 cm; scaled with 1 / voxel^2) is not taken for a hand (default 30; 0: off): in
+        p43, whose shirt is skin-coloured, the only left-hand region at frame 0 was a 16-voxel
+        speckle, and that hand model later took 8-18-voxel speckles 12-29 cm from the wrist
+        for the hand, dragging the arm (f52-57). Such a hand is then tracked without skin.
     plain_capped : bool
         In plain clothes (not loose) score limb re-seeds as with ``limb_capped`` (default
         True): uncapped, a forearm folded back onto its upper arm and swallowing its points
@@ -437,7 +449,7 @@ class EllipsoidTracker(FoldStage):
             velocity_torso=None if g("velocity_torso") is None else float(g("velocity_torso")),
             loose_fit=dict(g("loose_fit", LOOSE_FIT)), plain_fit=dict(g("plain_fit", PLAIN_FIT)), loose_velocity=float(g("loose_velocity", LOOSE_VELOCITY)),
             plain_velocity=None if g("plain_velocity", PLAIN_VELOCITY) is None else float(g("plain_velocity", PLAIN_VELOCITY)),
-            plain_capped=bool(g("plain_capped", True)),
+            plain_capped=bool(g("plain_capped", True)), hand_min=float(g("hand_min", HAND_MIN)),
             hand_check=float(g("hand_check", HAND_CHECK)), hand_refit=int(g("hand_refit", 0)),
             hand_trust=float(g("hand_trust", HAND_TRUST)),
             hand_gate=tuple(float(v) for v in g("hand_gate", HAND_GATE)),
@@ -475,7 +487,9 @@ class EllipsoidTracker(FoldStage):
         skm = _learn_skin(static, inputs, idx, joints, loose=static.loose_ratio > 0 and bool(rs.loose_limbs(model, static.loose_ratio)))
         if skm is not None:
             regions = sk.skin_regions(inputs["colour/surface"], inputs["colour/rgb"], grid, occupied=idx, model=skm, near=_joint_anchors(joints))
-        pick = frame0_anchors(regions, idx, labels, grid, joints)
+        plain = not (static.loose_ratio > 0 and bool(rs.loose_limbs(model, static.loose_ratio)))
+        min_hand = static.hand_min * (0.01 / grid.voxel) ** 2 if plain else 0.0  # surface voxels scale with 1 / voxel^2
+        pick = frame0_anchors(regions, idx, labels, grid, joints, min_hand)
         skin_pos = np.full((len(ANCHORS), 3), np.nan)
         skin_size = np.zeros(len(ANCHORS))
         for k, r in enumerate(pick):
