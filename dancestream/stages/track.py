@@ -327,7 +327,9 @@ class EllipsoidTracker(FoldStage):
         A spin with the arms held on the chest leaves the torso's heading weakly seen in the
         hull (the arms round it off); with 0.6 the prediction lags the turn by 40 % per frame,
         the fit follows only part of it and the folded arms drift 11-19 cm (p41 f111-135).
-        300-frame plain tuning takes, failure frames 0.6 -> 0.8: see the commit message.
+        300-frame plain tuning takes, failure frames main -> 0.8 with ``plain_capped`` and
+        ``hand_min``: p41 34 -> 3, p43 24 -> 10, p45 8 -> 4, p47 27 -> 14 (0.7: 29, 12, 1, 22;
+        the limbs at 0.8 too: 2, 19, 11, 9); validation p49 27 -> 0, p51 69 -> 56.
     hand_min : float
         In plain clothes (not loose) a frame-0 skin region of fewer than ``hand_min`` voxels
         (at 1 cm; scaled with 1 / voxel^2) is not taken for a hand (default 30; 0: off): in
