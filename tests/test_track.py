@@ -1,6 +1,8 @@
 """The fold stage: published and recovering variants driven frame by frame as the engine does."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -827,3 +829,59 @@ def test_loose_step_folds_a_backward_knee_forward(phantom_take, tracked3):
 
     assert left_bend(knee_fold=-1.0) < -0.02
     assert left_bend() > 0.02
+
+
+def test_plain_prediction_keeps_up_with_a_spin(phantom_take):
+    """In plain clothes the torso's prediction carries at least 3/4 of its last turn (a spin
+    with the arms on the chest is followed mostly by its momentum); the limbs keep ``velocity``
+    and loose clothes their own ``loose_velocity``."""
+    from dancestream.model import kinematics as kin
+    from dancestream.stages import track as tk
+
+    g, mot, _, _ = phantom_take
+    static = EllipsoidTracker().setup(_context(g, mot[0], N_FRAMES))
+    turn = np.zeros((11, 3))
+    turn[:, 2] = 0.1  # every joint turned 0.1 rad about z in the last frame
+    prev = {"pose/joint_angle": np.zeros((11, 3)), "pose/joint_position": np.zeros((16, 3)),
+            "pose/angle_velocity": turn, "pose/root_velocity": np.array([0.02, 0.0, 0.0])}
+    ang0, root0 = tk.predict_pose(tk.plain_static(static), prev)
+    carried = np.linalg.norm(ang0, axis=1) / 0.1
+    trunk = [0, 1, 6]  # Head, Body, Waist
+    assert np.all(carried[trunk] >= 0.75) and np.all(carried[trunk] <= 1.0)
+    limbs = [i for i in range(11) if i not in trunk]
+    assert np.allclose(carried[limbs], static.velocity)
+    assert 0.015 <= root0[0] <= 0.02
+    # off: the torso is damped like the limbs
+    ang_off, _ = tk.predict_pose(tk.plain_static(replace(static, plain_velocity=None)), prev)
+    assert np.allclose(np.linalg.norm(ang_off, axis=1) / 0.1, static.velocity)
+    assert np.allclose(kin.rotvec_to_matrix(ang0)[trunk, 2, 2], 1.0)  # still a turn about z
+
+
+def test_frame0_speckles_are_no_hand_model(phantom_take):
+    """A frame-0 skin region below ``hand_min`` voxels is not taken for a hand in plain clothes
+    (the face is kept), and the hand model is then empty."""
+    from dancestream.stages import init as ini
+    from dancestream.stages import labelling as lb
+    from dancestream.stages import skin as sk
+    from dancestream.stages.track import frame0_anchors
+
+    g, mot, frames, _ = phantom_take
+    idx = lb.occupied_voxels(np.asarray(frames[0]["hull/occupancy"], dtype=bool))
+    pts = g.centres(idx)
+    regions = sk.skin_regions(frames[0]["colour/surface"], frames[0]["colour/rgb"], g, occupied=idx)
+    labels, _ = ini.label_frame0(idx, pts, mot[0])
+    pick = frame0_anchors(regions, idx, labels, g, mot[0])
+    assert np.all(pick >= 0)
+    hands = regions.size[pick[1:]]
+    floor = float(hands.min()) + 1.0  # just above the smaller hand
+    pick2 = frame0_anchors(regions, idx, labels, g, mot[0], min_hand=floor)
+    assert pick2[0] == pick[0]  # the face whatever its size
+    small = 1 + int(np.argmin(hands))
+    assert pick2[small] == -1 and pick2[3 - small] == pick[3 - small]
+    # through the tracker: the floor in voxels at 1 cm, scaled to the grid's voxel
+    ctx = _context(g, mot[0], N_FRAMES)
+    st = EllipsoidTracker(hand_min=floor * (g.voxel / 0.01) ** 2)
+    model, out = st.init(st.setup(ctx), frames[0])
+    part = (3, 5)[small - 1]  # the hand's forearm
+    assert model["model/skin_size"][part] == 0 and out["pose/skin_size"][small] == 0
+    assert model["model/skin_size"][(3, 5)[2 - small]] > 0

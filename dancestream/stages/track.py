@@ -79,8 +79,14 @@ HAND_CHECK = 0.05
 HAND_TRUST = 0.02
 #: Lost hands (plain clothes): (size ratio, RGB distance) of hand_check.lost_hands.
 HAND_RESEED = (3.0, 35.0)
+#: Plain clothes: smallest frame-0 skin region (voxels at 1 cm) taken for a hand model; plain
+#: tuning takes' frame-0 hands have 58-407 voxels, a 16-voxel speckle once made p43's.
+HAND_MIN = 30.0
 #: Fit overrides in plain clothes (not loose): hull points deep in the torso's core are not the arms'.
 PLAIN_FIT = {"torso_guard": 1.0}
+#: Damping of the torso's prediction in plain clothes (not loose): a spin with the arms held on
+#: the chest leaves the torso's heading weakly seen, and 0.6 let it lag (see ``plain_velocity``).
+PLAIN_VELOCITY = 0.8
 
 @dataclass
 class TrackerStatic:
@@ -106,6 +112,9 @@ class TrackerStatic:
     velocity_torso: float | None = None  # damping of the head's, body's and waist's prediction (None: velocity)
     loose_fit: dict | None = None  # FitParams overrides for takes in loose clothes
     plain_fit: dict | None = None  # FitParams overrides for takes in plain clothes (not loose)
+    plain_velocity: float | None = None  # velocity_torso for takes in plain clothes (not loose); None: velocity_torso
+    plain_capped: bool = False  # plain clothes (not loose): limb re-seeds scored as with limb_capped
+    hand_min: float = 0.0  # plain clothes (not loose): frame-0 skin regions below this many voxels (at 1 cm) are no hand model
     loose_velocity: float | None = None  # velocity_torso for takes in loose clothes
     hand_check: float = HAND_CHECK  # > 0: hand anchors kept only within this of the hands of a fit without them (m)
     hand_gate: tuple = HAND_GATE  # (neck, elbow, reach) of hand_check.hand_allowed; (): off
@@ -209,9 +218,11 @@ def skin_agreement(model: BodyModel, W: np.ndarray, o: np.ndarray, regions: sk.S
     return hit / n if n else 0.0
 
 
-def frame0_anchors(regions: sk.SkinRegions, idx: np.ndarray, labels: np.ndarray, grid, joints: np.ndarray) -> np.ndarray:
+def frame0_anchors(regions: sk.SkinRegions, idx: np.ndarray, labels: np.ndarray, grid, joints: np.ndarray, min_hand: float = 0.0) -> np.ndarray:
     """Region index of each anchor at frame 0: the largest skin region mostly labelled with the
-    anchor's part, nearest the head centre (face) or the wrist (hands); -1 when none."""
+    anchor's part, nearest the head centre (face) or the wrist (hands); -1 when none. Regions
+    of fewer than ``min_hand`` voxels are not taken for a hand (a speckle made a hand model
+    that later took other speckles for the hand)."""
     out = np.full(len(ANCHORS), -1, dtype=np.int64)
     if len(regions.size) == 0:
         return out
@@ -230,7 +241,7 @@ def frame0_anchors(regions: sk.SkinRegions, idx: np.ndarray, labels: np.ndarray,
             pos = np.minimum(np.searchsorted(flat[order], f), len(order) - 1)
             hit = flat[order][pos] == f
             lab = labels[order][pos[hit]]
-            if len(lab) == 0 or np.mean(lab == ANCHOR_PART[k] + 1) < 0.5:
+            if len(lab) == 0 or np.mean(lab == ANCHOR_PART[k] + 1) < 0.5 or (k > 0 and regions.size[r] < min_hand):
                 continue
             d = np.linalg.norm(regions.centroid[r] - ref[a])
             if d < best_d and d < 0.25 and r not in out:
@@ -314,6 +325,24 @@ class EllipsoidTracker(FoldStage):
     velocity_torso : float, optional
         Damping of the head's, body's and waist's (and the root's) prediction; default
         ``velocity``.
+    plain_velocity : float, optional
+        ``velocity_torso`` in plain clothes (not loose; default 0.8, None: ``velocity_torso``).
+        A spin with the arms held on the chest leaves the torso's heading weakly seen in the
+        hull (the arms round it off); with 0.6 the prediction lags the turn by 40 % per frame,
+        the fit follows only part of it and the folded arms drift 11-19 cm (p41 f111-135).
+        300-frame plain tuning takes, failure frames main -> 0.8 with ``plain_capped`` and
+        ``hand_min``: p41 34 -> 3, p43 24 -> 10, p45 8 -> 4, p47 27 -> 14 (0.7: 29, 12, 1, 22;
+        the limbs at 0.8 too: 2, 19, 11, 9); validation p49 27 -> 0, p51 69 -> 56.
+    hand_min : float
+        In plain clothes (not loose) a frame-0 skin region of fewer than ``hand_min`` voxels
+        (at 1 cm; scaled with 1 / voxel^2) is not taken for a hand (default 30; 0: off): in
+        p43, whose shirt is skin-coloured, the only left-hand region at frame 0 was a 16-voxel
+        speckle, and that hand model later took 8-18-voxel speckles 12-29 cm from the wrist
+        for the hand, dragging the arm (f52-57). Such a hand is then tracked without skin.
+    plain_capped : bool
+        In plain clothes (not loose) score limb re-seeds as with ``limb_capped`` (default
+        True): uncapped, a forearm folded back onto its upper arm and swallowing its points
+        out-scored the good fit of an arm whose hand was briefly unseen (p47 f202, 36 cm).
     loose_ratio : float
         Loose-clothes mode when a limb's frame-0 labelling section (all its voxels, garment
         included) is more than ``loose_ratio`` (default 1.6; 0: never) times wider than its core
@@ -434,6 +463,8 @@ class EllipsoidTracker(FoldStage):
             loose_ratio=float(g("loose_ratio", LOOSE_RATIO)),
             velocity_torso=None if g("velocity_torso") is None else float(g("velocity_torso")),
             loose_fit=dict(g("loose_fit", LOOSE_FIT)), plain_fit=dict(g("plain_fit", PLAIN_FIT)), loose_velocity=float(g("loose_velocity", LOOSE_VELOCITY)),
+            plain_velocity=None if g("plain_velocity", PLAIN_VELOCITY) is None else float(g("plain_velocity", PLAIN_VELOCITY)),
+            plain_capped=bool(g("plain_capped", True)), hand_min=float(g("hand_min", HAND_MIN)),
             hand_check=float(g("hand_check", HAND_CHECK)), hand_refit=int(g("hand_refit", 0)),
             hand_trust=float(g("hand_trust", HAND_TRUST)),
             hand_gate=tuple(float(v) for v in g("hand_gate", HAND_GATE)),
@@ -471,7 +502,9 @@ class EllipsoidTracker(FoldStage):
         skm = _learn_skin(static, inputs, idx, joints, loose=static.loose_ratio > 0 and bool(rs.loose_limbs(model, static.loose_ratio)))
         if skm is not None:
             regions = sk.skin_regions(inputs["colour/surface"], inputs["colour/rgb"], grid, occupied=idx, model=skm, near=_joint_anchors(joints))
-        pick = frame0_anchors(regions, idx, labels, grid, joints)
+        plain = not (static.loose_ratio > 0 and bool(rs.loose_limbs(model, static.loose_ratio)))
+        min_hand = static.hand_min * (0.01 / grid.voxel) ** 2 if plain else 0.0  # surface voxels scale with 1 / voxel^2
+        pick = frame0_anchors(regions, idx, labels, grid, joints, min_hand)
         skin_pos = np.full((len(ANCHORS), 3), np.nan)
         skin_size = np.zeros(len(ANCHORS))
         for k, r in enumerate(pick):
@@ -554,19 +587,15 @@ class EllipsoidTracker(FoldStage):
             # are cloth, so follow turns with less damping and keep the model inside the hull
             static = replace(static, fit=replace(static.fit, **(static.loose_fit or {})),
                              velocity_torso=static.velocity_torso if static.loose_velocity is None else static.loose_velocity)
-        elif static.plain_fit:  # plain clothes: an arm held against the torso must not swallow it
-            static = replace(static, fit=replace(static.fit, **static.plain_fit))
+        else:
+            static = plain_static(static)
         grid = static.grid
         idx, pts = _frame_inputs(grid, inputs)
         box = lb.Box(idx)
         ang1 = np.asarray(prev["pose/joint_angle"], dtype=np.float64)
         root1 = np.asarray(prev["pose/joint_position"], dtype=np.float64)[0]
         # constant-velocity prediction (damped): the fit starts there and its prior is centred there
-        k = np.full((P, 1), static.velocity)
-        kt = static.velocity if static.velocity_torso is None else static.velocity_torso
-        k[list(_TRUNK)] = kt
-        ang0 = kin.matrix_to_rotvec(kin.rotvec_to_matrix(ang1) @ kin.rotvec_to_matrix(k * np.asarray(prev["pose/angle_velocity"])))
-        root0 = root1 + kt * np.asarray(prev["pose/root_velocity"])
+        ang0, root0 = predict_pose(static, prev)
         W0, o0 = m.frames(ang0, root0)
         yaw = None
         if static.fit.yaw_weight > 0:  # the torso's heading seen in the hull (loose clothes)
@@ -686,6 +715,35 @@ class EllipsoidTracker(FoldStage):
             "pose/reseeded": reseeded,
             **vel,
         }
+
+
+def plain_static(static: TrackerStatic) -> TrackerStatic:
+    """The settings of a frame in plain clothes (not loose): ``plain_fit`` overrides the fit
+    (an arm held against the torso must not swallow it), ``plain_velocity``, when set, is the
+    torso's damping (``velocity_torso``) and ``plain_capped`` scores limb re-seeds capped
+    (``limb_capped``)."""
+    if static.plain_fit:
+        static = replace(static, fit=replace(static.fit, **static.plain_fit))
+    if static.plain_velocity is not None:
+        static = replace(static, velocity_torso=static.plain_velocity)
+    if static.plain_capped:
+        static = replace(static, limb_capped=True)
+    return static
+
+
+def predict_pose(static: TrackerStatic, prev: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Damped constant-velocity prediction ``(angles (11, 3), root (3,))`` from the previous
+    frame's outputs: each joint turns on by ``static.velocity`` times its last rotation, the
+    head, body and waist (and the root's motion) by ``static.velocity_torso`` (default
+    ``velocity``)."""
+    ang1 = np.asarray(prev["pose/joint_angle"], dtype=np.float64)
+    root1 = np.asarray(prev["pose/joint_position"], dtype=np.float64)[0]
+    k = np.full((P, 1), static.velocity)
+    kt = static.velocity if static.velocity_torso is None else static.velocity_torso
+    k[list(_TRUNK)] = kt
+    ang0 = kin.matrix_to_rotvec(kin.rotvec_to_matrix(ang1) @ kin.rotvec_to_matrix(k * np.asarray(prev["pose/angle_velocity"])))
+    root0 = root1 + kt * np.asarray(prev["pose/root_velocity"])
+    return ang0, root0
 
 
 def fit_checking_hands(m: BodyModel, cpts: np.ndarray, cw: np.ndarray, ang0: np.ndarray, root0: np.ndarray, anchors: np.ndarray,
