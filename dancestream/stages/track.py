@@ -499,11 +499,11 @@ class EllipsoidTracker(FoldStage):
         W, o = model.frames(ang, root)
         part0, dist0, _ = ft.assign(cpts, W, o, model)
         model.core_weight = rs.inlier_weight(part0, dist0, cw, static.fit.cutoff)
-        skm = _learn_skin(static, inputs, idx, joints, loose=static.loose_ratio > 0 and bool(rs.loose_limbs(model, static.loose_ratio)))
+        loose = static.loose_ratio > 0 and bool(rs.loose_limbs(model, static.loose_ratio))
+        skm = _learn_skin(static, inputs, idx, joints, loose=loose)
         if skm is not None:
             regions = sk.skin_regions(inputs["colour/surface"], inputs["colour/rgb"], grid, occupied=idx, model=skm, near=_joint_anchors(joints))
-        plain = not (static.loose_ratio > 0 and bool(rs.loose_limbs(model, static.loose_ratio)))
-        min_hand = static.hand_min * (0.01 / grid.voxel) ** 2 if plain else 0.0  # surface voxels scale with 1 / voxel^2
+        min_hand = 0.0 if loose else static.hand_min * (0.01 / grid.voxel) ** 2  # surface voxels scale with 1 / voxel^2
         pick = frame0_anchors(regions, idx, labels, grid, joints, min_hand)
         skin_pos = np.full((len(ANCHORS), 3), np.nan)
         skin_size = np.zeros(len(ANCHORS))
