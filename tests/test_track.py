@@ -855,6 +855,11 @@ def test_plain_prediction_keeps_up_with_a_spin(phantom_take):
     ang_off, _ = tk.predict_pose(tk.plain_static(replace(static, plain_velocity=None)), prev)
     assert np.allclose(np.linalg.norm(ang_off, axis=1) / 0.1, static.velocity)
     assert np.allclose(kin.rotvec_to_matrix(ang0)[trunk, 2, 2], 1.0)  # still a turn about z
+    # an explicit velocity_torso wins over the plain default; an explicit plain_velocity over both
+    ctx = _context(g, mot[0], N_FRAMES)
+    for kw, want in (({"velocity_torso": 0.3}, 0.3), ({"velocity_torso": 0.3, "plain_velocity": 0.9}, 0.9)):
+        a, _ = tk.predict_pose(tk.plain_static(EllipsoidTracker(**kw).setup(ctx)), prev)
+        assert np.allclose(np.linalg.norm(a, axis=1)[trunk] / 0.1, want)
 
 
 def test_frame0_speckles_are_no_hand_model(phantom_take):

@@ -326,7 +326,8 @@ class EllipsoidTracker(FoldStage):
         Damping of the head's, body's and waist's (and the root's) prediction; default
         ``velocity``.
     plain_velocity : float, optional
-        ``velocity_torso`` in plain clothes (not loose; default 0.8, None: ``velocity_torso``).
+        ``velocity_torso`` in plain clothes (not loose; default 0.8, or ``velocity_torso`` when
+        that is given and this is not).
         A spin with the arms held on the chest leaves the torso's heading weakly seen in the
         hull (the arms round it off); with 0.6 the prediction lags the turn by 40 % per frame,
         the fit follows only part of it and the folded arms drift 11-19 cm (p41 f111-135).
@@ -463,7 +464,7 @@ class EllipsoidTracker(FoldStage):
             loose_ratio=float(g("loose_ratio", LOOSE_RATIO)),
             velocity_torso=None if g("velocity_torso") is None else float(g("velocity_torso")),
             loose_fit=dict(g("loose_fit", LOOSE_FIT)), plain_fit=dict(g("plain_fit", PLAIN_FIT)), loose_velocity=float(g("loose_velocity", LOOSE_VELOCITY)),
-            plain_velocity=None if g("plain_velocity", PLAIN_VELOCITY) is None else float(g("plain_velocity", PLAIN_VELOCITY)),
+            plain_velocity=_plain_velocity(g("plain_velocity"), g("velocity_torso")),
             plain_capped=bool(g("plain_capped", True)), hand_min=float(g("hand_min", HAND_MIN)),
             hand_check=float(g("hand_check", HAND_CHECK)), hand_refit=int(g("hand_refit", 0)),
             hand_trust=float(g("hand_trust", HAND_TRUST)),
@@ -715,6 +716,14 @@ class EllipsoidTracker(FoldStage):
             "pose/reseeded": reseeded,
             **vel,
         }
+
+
+def _plain_velocity(plain: float | None, torso: float | None) -> float | None:
+    """The torso's damping in plain clothes: ``plain`` when given, else None (``velocity_torso``
+    applies) when ``torso`` is given, else :data:`PLAIN_VELOCITY`."""
+    if plain is not None:
+        return float(plain)
+    return None if torso is not None else PLAIN_VELOCITY
 
 
 def plain_static(static: TrackerStatic) -> TrackerStatic:
