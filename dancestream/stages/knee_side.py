@@ -52,22 +52,34 @@ def knee_bends(W: np.ndarray, o: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     (2,) signed distances; NaN for a leg with no defined front (hip-ankle line vertical to the
     hip line's forward, or hip line degenerate).
     """
-    r_thigh, l_thigh = LEGS[0][0], LEGS[1][0]
-    fwd = _unit(np.cross(o[l_thigh] - o[r_thigh], _UP))
     out = np.full(len(LEGS), np.nan)
+    fwd = _hip_forward(o)
     if fwd is None:
         return out
-    for k, (t, s) in enumerate(LEGS):
-        hip, knee = o[t], o[s]
-        ankle = o[s] + lengths[s] * W[s][:, 0]
-        axis = _unit(ankle - hip)
-        if axis is None:
-            continue
-        f = _unit(fwd - (fwd @ axis) * axis)
-        if f is None:
-            continue
-        out[k] = float((knee - hip) @ f)
+    for k in range(len(LEGS)):
+        leg = _leg(W, o, lengths, fwd, k)
+        if leg is not None:
+            hip, knee, _, _, f = leg
+            out[k] = float((knee - hip) @ f)
     return out
+
+
+def _hip_forward(o: np.ndarray) -> np.ndarray | None:
+    """The body's forward direction from the hip line (lateral x up; None if degenerate)."""
+    return _unit(np.cross(o[LEGS[1][0]] - o[LEGS[0][0]], _UP))
+
+
+def _leg(W: np.ndarray, o: np.ndarray, lengths: np.ndarray, fwd: np.ndarray, k: int) -> tuple[np.ndarray, ...] | None:
+    """Hip, knee, ankle, the hip-ankle direction and ``fwd`` made orthogonal to it, of leg ``k``
+    of :data:`LEGS`; None when either direction is degenerate."""
+    t, s = LEGS[k]
+    hip, knee = o[t], o[s]
+    ankle = o[s] + lengths[s] * W[s][:, 0]
+    axis = _unit(ankle - hip)
+    if axis is None:
+        return None
+    f = _unit(fwd - (fwd @ axis) * axis)
+    return None if f is None else (hip, knee, ankle, axis, f)
 
 
 def _leg_frames(hip: np.ndarray, knee: np.ndarray, ankle: np.ndarray, fwd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -117,14 +129,11 @@ def fold_knees_forward(model, ang: np.ndarray, root: np.ndarray, margin: float) 
     bends = knee_bends(W, o, L)
     if not np.any(bends < -margin):
         return ang, folded
-    fwd = _unit(np.cross(o[LEGS[1][0]] - o[LEGS[0][0]], _UP))
+    fwd = _hip_forward(o)
     for k, (t, s) in enumerate(LEGS):
         if not bends[k] < -margin:
             continue
-        hip, knee = o[t], o[s]
-        ankle = o[s] + L[s] * W[s][:, 0]
-        axis = _unit(ankle - hip)
-        f = _unit(fwd - (fwd @ axis) * axis)
+        hip, knee, ankle, axis, f = _leg(W, o, L, fwd, k)
         foot = hip + ((knee - hip) @ axis) * axis  # the knee's foot on the hip-ankle line
         knee2 = foot + np.linalg.norm(knee - foot) * f  # turned about the line to straight in front
         Wt, Ws = _leg_frames(hip, knee2, ankle, fwd)
