@@ -467,6 +467,41 @@ def test_plain_labels_take_arm_containment_from_the_cores(tracked3):
     assert np.all(lb.key_labels(pts, W2, o2, ls) == 2)  # the core's containment leaves it to the Body
 
 
+def test_plain_labels_leave_the_flesh_below_the_hip_to_the_waist(tracked3):
+    """Points on a thigh's bone just below the hip, inside the Waist's section too, went to the
+    thigh (its section starts at the hip); with the thighs' containment starting later
+    (label_key.later_starts) they are the Waist's, while the rest of the thigh stays the thigh's;
+    the shins' start moves below the knee the same way."""
+    from dancestream.model import shape as shp
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import label_key as lk
+    from dancestream.stages import labelling as lb
+
+    _, static, model, last = tracked3
+    assert static.label_starts == lk.LABEL_STARTS  # the tracker's default
+    m = BodyModel.from_store(model)
+    W, o = m.frames(last["pose/joint_angle"], last["pose/joint_position"][0])
+    sec = lk.label_sections(m.section, m.core)
+    later = lk.later_starts(sec, m.bone_length, 0.085, 0.06)
+    assert np.array_equal(np.delete(later, 0, axis=1), np.delete(sec, 0, axis=1))
+    assert np.allclose(later[list(lk.THIGHS), 0] - sec[list(lk.THIGHS), 0], 0.085 * m.bone_length[list(lk.THIGHS)])
+    for thigh, shin in zip(lk.THIGHS, lk.SHINS):
+        L = m.bone_length[thigh]
+        # just below the hip, two thirds of the way from the thigh's bone to the Waist's (the groin)
+        axis = o[6] + W[6][:, 0] * ((o[thigh] - o[6]) @ W[6][:, 0])
+        near_hip = o[thigh] + (2 / 3) * (axis - o[thigh]) + np.outer(np.array([0.02, 0.04, 0.06]) * L, W[thigh][:, 0])
+        for part in (6, thigh):  # inside both sections
+            assert np.all(shp.section_key(near_hip, W[part], o[part], sec[part]) < 10.0)
+        assert np.all(lb.key_labels(near_hip, W, o, sec) == thigh + 1)
+        assert np.all(lb.key_labels(near_hip, W, o, later) == 7)  # Waist
+        mid = o[thigh] + np.outer(np.array([0.3, 0.5, 0.7]) * L, W[thigh][:, 0])
+        assert np.all(lb.key_labels(mid, W, o, later) == thigh + 1)
+        # on the shin's bone just below the knee: now in the shin's overshoot (key + 1)
+        below_knee = o[shin] + np.outer(np.array([0.01, 0.03]) * m.bone_length[shin], W[shin][:, 0])
+        k0 = shp.section_key(below_knee, W[shin], o[shin], sec[shin])
+        assert np.all(k0 < 1.0) and np.all(shp.section_key(below_knee, W[shin], o[shin], later[shin]) >= k0 + 1.0)
+
+
 def test_feet_joined_by_a_hem_are_found_below_it():
     """Two feet on the floor joined by cloth at the slab's top: one blob for feet_observed, two
     for bare_ends.feet_at_levels, each within 2 cm of its foot's slab centroid and matched to

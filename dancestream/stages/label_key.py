@@ -16,6 +16,19 @@ arm moves the chest and the other sleeve fall in it. The parts' cores (the body,
 0 within about 1.15 nominal radii of the bones) are what the truth labels: on the poses of a
 300-frame kimono take (seed 42, every 10th frame) labelling with the cores gives 90.7 % against
 85.7 % with the labelling sections (89.5 % with :func:`label_sections`).
+
+Where the legs meet the trunk and each other (:func:`later_starts`), a thigh's section starts at
+its hip joint, but the waist's flesh lies around that joint: in the synthetic truth (a voxel in
+both solids goes to the part whose bone it lies along) the buttock and groin below the hip are
+the Waist's. With the thighs' containment starting 8.5 % of their bone below the hip, and the
+shins' 6 % below the knee (the fitted knees sit 0.6-1.7 cm above the true ones on average, so
+the shins took the thighs' lowest voxels), the final labels of the six plain tuning takes
+(p41-p51, every 15th frame, from the stored poses of main 1772fef) rise from 95.22 to 95.95 %
+mean (each take +0.5-1.0, worst frames +0.3-1.3). Waist/thigh and thigh/shin were the largest
+confusions: 25 % and 20 % of all wrong voxels. From the true joints the thighs' start alone
+gives +0.3-0.5 (a labelling rule), the shins' nothing (it corrects the fit's knees). On all
+300 frames (poses unchanged): p41 95.5 -> 96.1, p43 94.7 -> 95.7, p45 95.9 -> 96.5, p47 95.7 ->
+96.3, p49 94.9 -> 95.8, p51 94.8 -> 95.5 % mean; worst frames 90.4-92.9 -> 91.4-93.1 %.
 """
 from __future__ import annotations
 
@@ -23,6 +36,11 @@ import numpy as np
 
 #: Parts whose labelling containment comes from their cores: the arms.
 ARMS: tuple[int, ...] = (2, 3, 4, 5)
+#: The thighs and the shins (part indices) of :func:`later_starts`.
+THIGHS: tuple[int, ...] = (7, 9)
+SHINS: tuple[int, ...] = (8, 10)
+#: Default (thigh, shin) shares of their bone of :func:`later_starts`.
+LABEL_STARTS: tuple[float, float] = (0.085, 0.06)
 #: Default (arm core scale, other section scale) of :func:`label_sections`.
 LABEL_RADII: tuple[float, float] = (0.9, 1.2)
 
@@ -36,6 +54,20 @@ def label_sections(section: np.ndarray, core: np.ndarray, arm_scale: float = LAB
     out[:, 4:6] *= other_scale
     a = list(arms)
     out[a, 4:6] = np.asarray(core, dtype=np.float64)[a, 4:6] * arm_scale
+    return out
+
+
+def later_starts(section: np.ndarray, bone_length: np.ndarray, thigh: float = LABEL_STARTS[0], shin: float = LABEL_STARTS[1],
+                 thighs: tuple[int, ...] = THIGHS, shins: tuple[int, ...] = SHINS) -> np.ndarray:
+    """Sections ``(11, 11)`` whose ``thighs``' extent starts ``thigh`` times their bone length
+    past their joint (the hip), and the ``shins``' ``shin`` times theirs (past the knee): the
+    start (column 0) moves along the bone, everything else is kept. Before the start a point
+    is in the overshoot, so the parent's section, which contains it, takes it."""
+    out = np.array(section, dtype=np.float64, copy=True)
+    L = np.asarray(bone_length, dtype=np.float64)
+    for parts, share in ((thighs, thigh), (shins, shin)):
+        p = list(parts)
+        out[p, 0] += share * L[p]
     return out
 
 

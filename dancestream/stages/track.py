@@ -122,6 +122,7 @@ class TrackerStatic:
     hand_refit: int = 0  # iterations of the fit with the kept hands from the fit without them (0: the whole fit from the prediction)
     yaw_start: float = 0.0  # share of the measured torso heading's error the prediction is turned by (fit.yaw_weight > 0)
     label_radii: tuple = lk.LABEL_RADII  # (arm core, other section) radius scales of the final labels' containment (plain clothes); (): off
+    label_starts: tuple = lk.LABEL_STARTS  # (thigh, shin) shares of their bone by which their final labels' containment starts past the hip / knee (plain clothes); (): off
     loose_feet: bool = False  # loose clothes: the feet searched below lower slabs too (bare_ends.feet_at_levels)
     loose_skin: bool = True  # loose clothes: learn the take's skin model at frame 0 even without skin_model
     face_tol: float = 0.15  # with face_reseed: the seen face this far (m) from the pose's tells a lost body
@@ -365,6 +366,12 @@ class EllipsoidTracker(FoldStage):
         Final labels of plain clothes (not loose): the arms' containment from their cores times
         ``arm``, the other parts' sections times ``other`` (:func:`~dancestream.stages.label_key.label_sections`;
         default (0.9, 1.2)); () keeps the frame-0 labelling sections.
+    label_starts : (thigh, shin)
+        Final labels of plain clothes (not loose): the thighs' containment starts ``thigh`` times
+        their bone below the hip and the shins' ``shin`` times theirs below the knee
+        (:func:`~dancestream.stages.label_key.later_starts`; default (0.085, 0.06); () off):
+        the waist's flesh lies around the hip joint. Six plain tuning takes' final labels from
+        the same poses: 95.22 -> 95.95 % mean.
     yaw_start : float
         Share of the measured shoulder heading's disagreement by which the prediction is turned
         before the fit (when ``fit.yaw_weight`` > 0; default 0: turning it fully, 1.0, lost the
@@ -471,6 +478,7 @@ class EllipsoidTracker(FoldStage):
             hand_gate=tuple(float(v) for v in g("hand_gate", HAND_GATE)),
             yaw_start=float(g("yaw_start", 0.0)),
             label_radii=tuple(float(v) for v in g("label_radii", lk.LABEL_RADII)),
+            label_starts=tuple(float(v) for v in g("label_starts", lk.LABEL_STARTS)),
             loose_feet=bool(g("loose_feet", False)), loose_skin=bool(g("loose_skin", True)),
             face_reseed=float(g("face_reseed", 0.8)), face_tol=float(g("face_tol", 0.15)),
             face_turn=bool(g("face_turn", False)), face_flip=bool(g("face_flip", False)),
@@ -703,6 +711,8 @@ class EllipsoidTracker(FoldStage):
             sec = lk.core_sections(m.core, static.loose_label_core) if static.loose_label_core > 0 else m.section
         else:
             sec = lk.label_sections(m.section, m.core, *static.label_radii) if static.label_radii else m.section
+            if static.label_starts:
+                sec = lk.later_starts(sec, m.bone_length, *static.label_starts)
         final = lb.key_labels_blocked(pts, inv, cpts, W, o, sec, n_cand=2)
         final = lb.keep_largest(box, final)
         return {
