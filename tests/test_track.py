@@ -890,3 +890,70 @@ def test_frame0_speckles_are_no_hand_model(phantom_take):
     part = (3, 5)[small - 1]  # the hand's forearm
     assert model["model/skin_size"][part] == 0 and out["pose/skin_size"][small] == 0
     assert model["model/skin_size"][(3, 5)[2 - small]] > 0
+
+
+def test_face_anchor_far_off_fades_with_face_scale(phantom_take, tracked3, coarse3):
+    """A face centroid dragged 10 cm sideways (skin-like cloth merged with it) pulls the head
+    after it with the full-weight anchor, less with ``face_scale``; a face on the head is
+    followed alike."""
+    from dancestream.stages import fitting as ft
+    from dancestream.stages.track import anchor_positions
+
+    g, mot, frames, _ = phantom_take
+    st, static, model, last = tracked3
+    m, cpts, cw = coarse3
+    ang0, root0 = last["pose/joint_angle"], last["pose/joint_position"][0]
+    anchors = anchor_positions(m, *m.frames(ang0, root0))
+    assert ft.face_pull(0.1, 0.0) == 1.0 and ft.face_pull(0.0, 0.04) == 1.0 and ft.face_pull(0.08, 0.04) == pytest.approx(0.2)
+    bad = anchors.copy()
+    bad[0] += [0.1, 0.0, 0.0]
+    head = 0  # head_top
+    err = {}
+    for scale in (0.0, 0.04):
+        params = replace(static.fit, face_scale=scale)
+        a, r, _ = ft.fit_articulated(m, cpts, cw, ang0, root0, bad, params)
+        err[scale] = np.linalg.norm(kin_joints(m, a, r)[head] - mot[3][head])
+        a, r, _ = ft.fit_articulated(m, cpts, cw, ang0, root0, anchors, params)
+        assert np.linalg.norm(kin_joints(m, a, r)[head] - mot[3][head]) < 0.03
+    assert err[0.0] > 0.08 and err[0.04] < err[0.0] - 0.02
+
+
+def test_two_faces_seen_split_the_face_reseed_evidence():
+    """The face followed near its prediction and the face seen at the hull's top: two regions
+    15 cm apart split (no re-seed on the top's word alone), 5 cm apart or a missing one do not."""
+    from dancestream.stages import head_first as hf
+
+    top_face = np.array([0.1, 0.2, 1.5])
+    assert hf.faces_split(top_face + [0.15, 0.0, 0.0], top_face, 0.1)
+    assert not hf.faces_split(top_face + [0.05, 0.0, 0.0], top_face, 0.1)
+    assert not hf.faces_split(np.full(3, np.nan), top_face, 0.1)  # nothing followed: the top decides
+    assert not hf.faces_split(top_face + [0.15, 0.0, 0.0], None, 0.1)
+
+
+def test_loose_arm_outside_the_hull_waits_for_its_hand(phantom_take, tracked3):
+    """In loose clothes a limb lying outside the hull is re-seeded; with ``outside_arms`` False
+    an arm is not on that alone (its sleeve's bag misleads the re-seed), a leg still is."""
+    from dancestream.model import kinematics as kin
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import fitting as ft
+    from dancestream.stages import hull_terms as ht
+    from dancestream.stages import reseed as rs
+    from dancestream.stages.track import coarse_with_inverse
+
+    g, mot, frames, _ = phantom_take
+    st, static, model, last = tracked3
+    m = BodyModel.from_store(model)
+    a = last["pose/joint_angle"].copy()
+    turn = kin.rotvec_to_matrix(np.array([0.0, 1.4, 0.0]))
+    for i in (7, 4):  # R-Thigh and L-UpperArm thrown 80 degrees off, out of the hull
+        a[i] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(a[i]) @ turn)
+    idx = np.argwhere(frames[3]["hull/occupancy"])
+    cp, cw, _ = coarse_with_inverse(idx, g.centres(idx), static.coarse)
+    hull = ht.HullLookup.build(idx, g, cp)
+    root = last["pose/joint_position"][0]
+    part, dist, _ = ft.assign(cp, *m.frames(a, root), m)
+    info = {"assign": part, "dist": dist}
+    *_, out = rs.reseed_limbs(m, cp, cw, a, root, info, None, static.fit, loose_ratio=0.5, hull=hull)
+    assert out[[4, 5, 7, 8]].all()
+    *_, out = rs.reseed_limbs(m, cp, cw, a, root, info, None, static.fit, loose_ratio=0.5, hull=hull, outside_arms=False)
+    assert out[[7, 8]].all() and not out[[2, 3, 4, 5]].any()

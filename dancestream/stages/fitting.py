@@ -120,6 +120,7 @@ class FitParams:
     torso_guard: float = 0.0  # > 0: hull points this deep in the Body/Waist core are not the arms' (off: 1.0 helps plain takes, not kimono)
     yaw_weight: float = 0.0  # share of the data weight per yaw_sigma^2 of a measured torso heading's error (torso_yaw; 0: off)
     yaw_sigma: float = 0.1  # radians
+    face_scale: float = 0.0  # metres: the face anchor's weight is 1 / (1 + (r / face_scale)^2) for its residual r at the start pose (skin-like cloth touching the face drags its centroid; 0: full weight)
 
 
 
@@ -288,6 +289,21 @@ def foot_weighted(model: BodyModel, pts: np.ndarray, weight: np.ndarray, gain: f
     return np.where(pts[:, 2] < float(top.max()), weight * gain, weight)
 
 
+def face_pull(residual: float, scale: float) -> float:
+    """Weight ``1 / (1 + (residual / scale)^2)`` of the face anchor, from its residual at the
+    fit's start pose (the prediction; fixed over the iterations: re-weighted at every iteration
+    the anchor would still win wherever the hull's points hardly resist, as in a robe); 1 when
+    ``scale`` is 0.
+
+    Under a robe, skin-coloured stripes touching the collar split from or merge with the face
+    region and shift its centroid sideways by up to ~9 cm from frame to frame; a full-weight
+    anchor drags the head (and the chest below it) after it. The weighted anchor still pulls a
+    pose a few centimetres off onto the face but lets a centroid far from the prediction fade."""
+    if scale <= 0:
+        return 1.0
+    return 1.0 / (1.0 + (residual / scale) ** 2)
+
+
 def fit_articulated(
     model: BodyModel,
     pts: np.ndarray,
@@ -331,6 +347,7 @@ def fit_articulated(
     act = np.ones(P, dtype=bool) if active is None else np.asarray(active, dtype=bool)
     colmask = np.concatenate([[act[0]] * 3, np.repeat(act, 3)])
     wfit = foot_weighted(model, pts, weight, params.foot_gain)
+    face_w = 1.0
     for it in range(params.n_iter):
         W, o = model.frames(ang, rt)
         parts, Ws, os_, secs, flags = cores(model, W, o)
@@ -368,8 +385,10 @@ def fit_articulated(
                     H += wa * np.outer(Jd, Jd)
                     g += wa * Jd * (dn - d0)
                 else:
-                    H += wa * Ja.T @ Ja
-                    g += wa * Ja.T @ (x - obs)
+                    if it == 0:  # the face's weight from the start pose's residual (the prediction)
+                        face_w = face_pull(float(np.linalg.norm(x - obs)), params.face_scale)
+                    H += wa * face_w * Ja.T @ Ja
+                    g += wa * face_w * Ja.T @ (x - obs)
         if feet is not None:
             wf = params.foot_weight * wtot / params.foot_sigma**2
             for i in range(P):

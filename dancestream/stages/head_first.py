@@ -5,7 +5,8 @@ head on the shoulders and still explain as many hull points as the truth (the he
 explains two to three times its frame-0 weight). The head is never clothed: the top of the
 hull near its vertical axis is the head top, and the face is the face-sized skin region just
 below it. :func:`face_at_top` finds it without the pose; when the fitted pose puts its face
-far from it (:func:`face_contradicts`), :func:`face_seeds` makes whole-body starts with the
+far from it (:func:`face_contradicts`; unless the face followed from frame to frame is another
+region, :func:`faces_split`), :func:`face_seeds` makes whole-body starts with the
 head top at the hull's top and the head turned so that the model's face lies toward the seen
 face, the torso upright, and the limbs as before or hanging (arms down, legs straight); the
 re-seed fits them with the face as an anchor
@@ -70,6 +71,15 @@ def face_contradicts(model: BodyModel, W: np.ndarray, o: np.ndarray, face: np.nd
         return False
     p = face_position(model, W, o)
     return bool(np.all(np.isfinite(p)) and np.linalg.norm(p - face) > tol)
+
+
+def faces_split(tracked: np.ndarray | None, face: np.ndarray | None, tol: float = 0.1) -> bool:
+    """Whether the face ``tracked`` from frame to frame (the skin region nearest the predicted
+    face) and the face seen at the hull's top ``face`` are two regions more than ``tol`` m
+    apart; False when either is missing."""
+    if face is None or tracked is None or not np.all(np.isfinite(tracked)):
+        return False
+    return bool(np.linalg.norm(np.asarray(tracked, dtype=np.float64) - face) > tol)
 
 
 def face_turned(model: BodyModel, W: np.ndarray, o: np.ndarray, face: np.ndarray | None, top: np.ndarray | None,

@@ -24,6 +24,7 @@ P = 11
 
 #: Limb chains (root part, child part) that can be lost and re-seeded.
 LIMBS: tuple[tuple[int, int], ...] = ((2, 3), (4, 5), (7, 8), (9, 10))
+_HANDS = frozenset(int(i) for i in ANCHOR_PART[1:])  # the forearms (their ends are the hands)
 
 
 def inlier_weight(part: np.ndarray, dist: np.ndarray, weight: np.ndarray, cutoff: float) -> np.ndarray:
@@ -127,6 +128,7 @@ def reseed_limbs(
     far_foot: float = 0.15,
     loose_keep: float = 0.6,
     loose_outside: float = 0.3,
+    outside_arms: bool = True,
     found: np.ndarray | None = None,
     found_tol: float = 0.05,
 ) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
@@ -160,6 +162,11 @@ def reseed_limbs(
     cloth's points mislead those tests); the
     candidate turned toward a seen foot is fitted to it and kept when the foot lands within
     ``far_foot`` of it and the limb explains at least ``loose_keep`` of its current weight.
+
+    With ``outside_arms`` False a loose arm is not re-seeded for lying outside the hull alone
+    (only for a hand seen away from its wrist): under a wide sleeve the points nobody explains
+    near the elbow are the sleeve's bag, and the forearm re-seeded toward them hangs in it
+    (k50 f46: the wrist 12 -> 33 cm off); the fit's inside term pulls the arm back instead.
 
     ``found`` ``(A, 3)``: hands seen away from the predicted ones that are not anchors
     (:func:`dancestream.stages.hand_check.lost_hands`; NaN rows: none). Such a hand also tells
@@ -204,7 +211,7 @@ def reseed_limbs(
     outside = set()
     if loose and hull is not None:
         share = outside_share(model, W, o, hull)
-        outside = {(a, c) for a, c in loose if max(share[a], share[c]) > loose_outside}
+        outside = {(a, c) for a, c in loose if max(share[a], share[c]) > loose_outside and (outside_arms or c not in _HANDS)}
     fits = 0
     order = sorted(LIMBS, key=lambda l: min(ratio[l[0]], ratio[l[1]]))
     cut = max(params.cutoff, params.cutoff_start)

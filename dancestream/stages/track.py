@@ -127,6 +127,8 @@ class TrackerStatic:
     face_tol: float = 0.15  # with face_reseed: the seen face this far (m) from the pose's tells a lost body
     face_flip: bool = False  # with face_reseed: a face seen on another side of the head than the pose's also tells a lost body
     face_turn: bool = False  # with face_reseed: seeds also with the torso turned onto the shoulder heading seen in the hull
+    loose_arm_outside: bool = True  # loose clothes: an arm lying outside the hull is re-seeded without a hand seen (reseed_limbs' outside_arms)
+    face_split: float = 0.0  # with face_reseed: no re-seed when the face tracked near the prediction lies this far (m) from the face at the hull's top (two faces seen; 0: off)
     hand_reseed: tuple = HAND_RESEED  # plain clothes: (size ratio, colour distance) of hand_check.lost_hands, hands seen far from the prediction re-seed their arm; (): off
     loose_hands: bool = True  # loose clothes: hands not found near their prediction searched within the arm's reach for the limb re-seeds (lost_hands)
     feet_lateral: float = 0.05  # loose clothes: the two feet seen are matched to the shins by their order along the hip line when this far apart along it (m; 0: by distance)
@@ -408,6 +410,12 @@ class EllipsoidTracker(FoldStage):
         more than ``face_tol`` m from the pose's face, re-seed the whole body from it
         (:mod:`~dancestream.stages.head_first`), kept at ``face_reseed`` times the pose's score
         (0: off): a lost pose sits in the robe's torso and explains as much of the hull.
+        ``face_split`` (m; 0: off): no such re-seed when the face tracked near the predicted
+        one (the fit's face anchor) lies farther than this from the face at the hull's top
+        (:func:`~dancestream.stages.head_first.faces_split`): two skin regions each taken for
+        the face, and the one followed from frame to frame is no worse a witness than the top's
+        (robe stripes of the face's colour touch the collar). Over the 300-frame kimono tuning
+        takes such re-seeds mostly started the long failures (k46 f42, k48 f9).
         ``face_turn``: also seeds with the torso turned onto the shoulder heading seen in the
         hull (:func:`~dancestream.stages.head_first.torso_turned`); off by default (one lost
         frame of seed 34: shoulders 16 -> 5 cm, but over 300 frames 72.2 -> 67.4 %).
@@ -473,7 +481,8 @@ class EllipsoidTracker(FoldStage):
             label_radii=tuple(float(v) for v in g("label_radii", lk.LABEL_RADII)),
             loose_feet=bool(g("loose_feet", False)), loose_skin=bool(g("loose_skin", True)),
             face_reseed=float(g("face_reseed", 0.8)), face_tol=float(g("face_tol", 0.15)),
-            face_turn=bool(g("face_turn", False)), face_flip=bool(g("face_flip", False)),
+            face_turn=bool(g("face_turn", False)), face_flip=bool(g("face_flip", False)), face_split=float(g("face_split", 0.0)),
+            loose_arm_outside=bool(g("loose_arm_outside", True)),
             hand_reseed=tuple(float(v) for v in g("hand_reseed", HAND_RESEED)),
             loose_label_core=float(g("loose_label_core", 1.0)), feet_lateral=float(g("feet_lateral", 0.05)),
             loose_hands=bool(g("loose_hands", True)), knee_fold=float(g("knee_fold", 0.02)),
@@ -668,6 +677,8 @@ class EllipsoidTracker(FoldStage):
             top = hf.hull_top(cpts, cw)
             face = None if top is None else hf.face_at_top(inputs["colour/surface"], inputs["colour/rgb"], grid, idx, top, m.skin_size[0], skm)
             Wf, of = m.frames(ang, root)
+            if static.face_split > 0 and hf.faces_split(anchors[0], face, static.face_split):
+                face = None  # the face followed from the last frame is elsewhere: the top's may be cloth
             if hf.face_contradicts(m, Wf, of, face, static.face_tol) or (static.face_flip and hf.face_turned(m, Wf, of, face, top)):
                 ang, root, info, whole = hf.reseed_from_face(m, cpts, cw, ang, root, info, face, top, static.fit, **kw,
                                                              skin=lambda W, o: skin_agreement(m, W, o, regions), keep=static.face_reseed,
@@ -682,7 +693,8 @@ class EllipsoidTracker(FoldStage):
         ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, limb_anchors, static.fit, **kw,
                                                     capped=static.limb_capped, veto=static.anchor_veto,
                                                     unexplained_ratio=static.limb_unexplained, sweep=static.limb_sweep, lost_ratio=static.limb_lost,
-                                                    feet_seen=seen, loose_ratio=static.loose_ratio, found=found)
+                                                    feet_seen=seen, loose_ratio=static.loose_ratio, found=found,
+                                                    outside_arms=static.loose_arm_outside)
         for k in np.flatnonzero(lost >= 0):  # a found hand whose arm was re-seeded onto it is seen
             if reseeded[ANCHOR_PART[k]] and not np.all(np.isfinite(anchors[k])):
                 anchors[k], skin_size[k] = regions.centroid[lost[k]], regions.size[lost[k]]
