@@ -957,3 +957,33 @@ def test_loose_arm_outside_the_hull_waits_for_its_hand(phantom_take, tracked3):
     assert out[[4, 5, 7, 8]].all()
     *_, out = rs.reseed_limbs(m, cp, cw, a, root, info, None, static.fit, loose_ratio=0.5, hull=hull, outside_arms=False)
     assert out[[7, 8]].all() and not out[[2, 3, 4, 5]].any()
+
+
+def test_loose_arm_reseeded_bent_toward_its_hand(phantom_take, tracked3):
+    """In loose clothes an arm thrown 80 degrees off with its hand seen where it truly is: with
+    ``loose_bent`` the re-seed starts bent toward the hand and ends with wrist and elbow on the
+    truth."""
+    from dancestream.model import kinematics as kin
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import fitting as ft
+    from dancestream.stages import hull_terms as ht
+    from dancestream.stages import reseed as rs
+    from dancestream.stages.track import anchor_positions, coarse_with_inverse
+
+    g, mot, frames, _ = phantom_take
+    st, static, model, last = tracked3
+    m = BodyModel.from_store(model)
+    ang, root = last["pose/joint_angle"], last["pose/joint_position"][0]
+    anchors = anchor_positions(m, *m.frames(ang, root))  # the phantom moves little per frame
+    anchors[1] = np.nan
+    a = ang.copy()
+    a[4] = kin.matrix_to_rotvec(kin.rotvec_to_matrix(a[4]) @ kin.rotvec_to_matrix(np.array([0.0, 1.4, 0.0])))
+    idx = np.argwhere(frames[3]["hull/occupancy"])
+    cp, cw, _ = coarse_with_inverse(idx, g.centres(idx), static.coarse)
+    hull = ht.HullLookup.build(idx, g, cp)
+    part, dist, _ = ft.assign(cp, *m.frames(a, root), m)
+    a2, r2, _, out = rs.reseed_limbs(m, cp, cw, a, root, {"assign": part, "dist": dist}, anchors, static.fit, loose_ratio=0.5,
+                                     hull=hull, loose_bent=True)
+    assert out[[4, 5]].all() and not out[[2, 3, 7, 8, 9, 10]].any()
+    err = np.linalg.norm(kin_joints(m, a2, r2) - mot[3], axis=1)
+    assert err[[8, 9]].max() < 0.05  # l_elbow, l_wrist

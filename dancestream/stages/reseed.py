@@ -129,6 +129,7 @@ def reseed_limbs(
     loose_keep: float = 0.6,
     loose_outside: float = 0.3,
     outside_arms: bool = True,
+    loose_bent: bool = False,
     found: np.ndarray | None = None,
     found_tol: float = 0.05,
 ) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
@@ -167,6 +168,10 @@ def reseed_limbs(
     (only for a hand seen away from its wrist): under a wide sleeve the points nobody explains
     near the elbow are the sleeve's bag, and the forearm re-seeded toward them hangs in it
     (k50 f46: the wrist 12 -> 33 cm off); the fit's inside term pulls the arm back instead.
+
+    With ``loose_bent`` a loose arm re-seeded toward its hand starts bent toward it
+    (:func:`bent_towards`: the elbow on the circle of solutions nearest the current one, as
+    the sleeve fills the hull around every one), not straight along the shoulder-hand line.
 
     ``found`` ``(A, 3)``: hands seen away from the predicted ones that are not anchors
     (:func:`dancestream.stages.hand_check.lost_hands`; NaN rows: none). Such a hand also tells
@@ -272,14 +277,18 @@ def reseed_limbs(
             fits += 1
             a2, r2 = ang.copy(), rt.copy()
             by_found = c in seen_hand and n_c == n_hand - 1
-            if by_found:  # bent toward the found hand, the elbow where the hull is
+            bent = loose_bent and (a, c) in loose and c in far and c in _HANDS  # the only candidate: the seen hand's
+            if bent:  # a loose arm bent toward its hand, the elbow nearest where it was (a sleeve fills the hull)
+                d0 = float(np.linalg.norm(model.skin_offset[c] - [model.bone_length[c], 0.0, 0.0]))
+                a2 = bent_towards(model, ang, rt, a, c, far[c], d0, hull)
+            elif by_found:  # bent toward the found hand, the elbow where the hull is
                 d0 = float(np.linalg.norm(model.skin_offset[c] - [model.bone_length[c], 0.0, 0.0]))
                 a2 = bent_towards(model, ang, rt, a, c, found[seen_hand[c][0]], d0, hull)
             elif turn is not None:
                 delta = np.zeros((P, 3))
                 delta[turn] = _turn_towards(W[turn][:, 0], d / np.linalg.norm(d))
                 a2, r2 = apply_update(ang, rt, W, np.zeros(3), delta)
-            if straight and not by_found:
+            if straight and not (by_found or bent):
                 a2[c] = model.rest_angle[c]
             anc = anchors
             if by_found:

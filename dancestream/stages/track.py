@@ -128,6 +128,7 @@ class TrackerStatic:
     face_flip: bool = False  # with face_reseed: a face seen on another side of the head than the pose's also tells a lost body
     face_turn: bool = False  # with face_reseed: seeds also with the torso turned onto the shoulder heading seen in the hull
     loose_arm_outside: bool = True  # loose clothes: an arm lying outside the hull is re-seeded without a hand seen (reseed_limbs' outside_arms)
+    loose_bent: bool = False  # loose clothes: an arm re-seeded toward its hand starts bent toward it, its elbow nearest the current one (reseed_limbs' loose_bent)
     face_split: float = 0.0  # with face_reseed: no re-seed when the face tracked near the prediction lies this far (m) from the face at the hull's top (two faces seen; 0: off)
     hand_reseed: tuple = HAND_RESEED  # plain clothes: (size ratio, colour distance) of hand_check.lost_hands, hands seen far from the prediction re-seed their arm; (): off
     loose_hands: bool = True  # loose clothes: hands not found near their prediction searched within the arm's reach for the limb re-seeds (lost_hands)
@@ -482,7 +483,7 @@ class EllipsoidTracker(FoldStage):
             loose_feet=bool(g("loose_feet", False)), loose_skin=bool(g("loose_skin", True)),
             face_reseed=float(g("face_reseed", 0.8)), face_tol=float(g("face_tol", 0.15)),
             face_turn=bool(g("face_turn", False)), face_flip=bool(g("face_flip", False)), face_split=float(g("face_split", 0.0)),
-            loose_arm_outside=bool(g("loose_arm_outside", True)),
+            loose_arm_outside=bool(g("loose_arm_outside", True)), loose_bent=bool(g("loose_bent", False)),
             hand_reseed=tuple(float(v) for v in g("hand_reseed", HAND_RESEED)),
             loose_label_core=float(g("loose_label_core", 1.0)), feet_lateral=float(g("feet_lateral", 0.05)),
             loose_hands=bool(g("loose_hands", True)), knee_fold=float(g("knee_fold", 0.02)),
@@ -694,7 +695,7 @@ class EllipsoidTracker(FoldStage):
                                                     capped=static.limb_capped, veto=static.anchor_veto,
                                                     unexplained_ratio=static.limb_unexplained, sweep=static.limb_sweep, lost_ratio=static.limb_lost,
                                                     feet_seen=seen, loose_ratio=static.loose_ratio, found=found,
-                                                    outside_arms=static.loose_arm_outside)
+                                                    outside_arms=static.loose_arm_outside, loose_bent=static.loose_bent)
         for k in np.flatnonzero(lost >= 0):  # a found hand whose arm was re-seeded onto it is seen
             if reseeded[ANCHOR_PART[k]] and not np.all(np.isfinite(anchors[k])):
                 anchors[k], skin_size[k] = regions.centroid[lost[k]], regions.size[lost[k]]
