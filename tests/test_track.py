@@ -246,7 +246,7 @@ def test_loose_clothes_reseed_limbs_from_feet_and_hull_only(phantom_take, tracke
     m = BodyModel.from_store(model)
     assert not rs.loose_limbs(m, 1.6)  # the capsule body wears nothing loose
     assert rs.loose_limbs(m, 0.5) == set(rs.LIMBS)
-    st = EllipsoidTracker(loose_ratio=0.5)  # every limb taken as loosely clothed
+    st = EllipsoidTracker(loose_ratio=0.5, loose_arm_outside=True)  # every limb taken as loosely clothed; arms re-seeded off the hull too
     static = st.setup(ctx)
     prev = dict(last)
     a = prev["pose/joint_angle"].copy()

@@ -127,9 +127,9 @@ class TrackerStatic:
     face_tol: float = 0.15  # with face_reseed: the seen face this far (m) from the pose's tells a lost body
     face_flip: bool = False  # with face_reseed: a face seen on another side of the head than the pose's also tells a lost body
     face_turn: bool = False  # with face_reseed: seeds also with the torso turned onto the shoulder heading seen in the hull
-    loose_arm_outside: bool = True  # loose clothes: an arm lying outside the hull is re-seeded without a hand seen (reseed_limbs' outside_arms)
-    loose_bent: bool = False  # loose clothes: an arm re-seeded toward its hand starts bent toward it, its elbow nearest the current one (reseed_limbs' loose_bent)
-    face_split: float = 0.0  # with face_reseed: no re-seed when the face tracked near the prediction lies this far (m) from the face at the hull's top (two faces seen; 0: off)
+    loose_arm_outside: bool = False  # loose clothes: an arm lying outside the hull is re-seeded without a hand seen (reseed_limbs' outside_arms)
+    loose_bent: bool = True  # loose clothes: an arm re-seeded toward its hand starts bent toward it, its elbow nearest the current one (reseed_limbs' loose_bent)
+    face_split: float = 0.1  # with face_reseed: no re-seed when the face tracked near the prediction lies this far (m) from the face at the hull's top (two faces seen; 0: off)
     hand_reseed: tuple = HAND_RESEED  # plain clothes: (size ratio, colour distance) of hand_check.lost_hands, hands seen far from the prediction re-seed their arm; (): off
     loose_hands: bool = True  # loose clothes: hands not found near their prediction searched within the arm's reach for the limb re-seeds (lost_hands)
     feet_lateral: float = 0.05  # loose clothes: the two feet seen are matched to the shins by their order along the hip line when this far apart along it (m; 0: by distance)
@@ -140,7 +140,7 @@ class TrackerStatic:
 
 #: Loose-clothes mode (see ``EllipsoidTracker``): section/core width ratio, fit overrides, torso velocity.
 LOOSE_RATIO = 1.6
-LOOSE_FIT = {"inside_weight": 0.02, "yaw_weight": 0.05, "foot_gain": 3.0}
+LOOSE_FIT = {"inside_weight": 0.02, "yaw_weight": 0.05, "foot_gain": 3.0, "face_scale": 0.04}
 LOOSE_VELOCITY = 0.9
 
 SKIN_VALUES = int(np.prod(sk.BINS)) + 9  # length of skin.SkinModel.to_array()
@@ -353,7 +353,7 @@ class EllipsoidTracker(FoldStage):
         (:func:`dancestream.stages.reseed.loose_limbs`; plain takes stay below 1.3): the torso
         is predicted with ``loose_velocity`` (default 0.9: under a robe the hull's torso is round
         and a spin is only followed by its momentum and the face), the fit uses ``loose_fit``
-        (default ``{"inside_weight": 0.02, "yaw_weight": 0.05, "foot_gain": 3.0}``: the model
+        (default ``{"inside_weight": 0.02, "yaw_weight": 0.05, "foot_gain": 3.0, "face_scale": 0.04}``: the model
         stays inside the hull; the shoulder and hip lines follow the headings measured in
         horizontal slices of the hull, :mod:`dancestream.stages.torso_yaw`, which also gate
         whole-body re-seeds: the obi's slice gives the hip line within 1-2 degrees, and on
@@ -361,7 +361,10 @@ class EllipsoidTracker(FoldStage):
         to 7 / 2 degrees (off before: validation seed 6 got worse with the session-4 fold); the
         points below the frame-0 feet slab, bare below the robe, weigh 3 times more
         (:func:`~dancestream.stages.fitting.foot_weighted`): the cloth a lifted knee pulls
-        forward otherwise drags the standing leg with it), and limbs are
+        forward otherwise drags the standing leg with it; the face anchor weighs
+        ``1 / (1 + (r / 0.04 m)^2)`` of its full weight for its distance r to the predicted face,
+        :func:`~dancestream.stages.fitting.face_pull`: robe stripes of the face's colour merge
+        with the face region and drag its centroid, k48 f3-10 joint error 7.3 -> 3.6 cm), and limbs are
         re-seeded only on what the cloth cannot fake: a hand or a foot seen away from the
         model's, or a centre line outside the hull. Use it with ``skin_model=True`` (the face).
     label_radii : (arm, other)
@@ -387,6 +390,13 @@ class EllipsoidTracker(FoldStage):
         the loose-limb re-seeds (not to the fit): once a forearm has sunk into its sleeve bag its
         hand lies beyond the gate and the hand check, and was never taken again (default True;
         seed 42, frames 165-240: 6.7 -> 4.3 cm).
+    loose_arm_outside, loose_bent : bool
+        In loose clothes ``loose_arm_outside`` False: an arm is not re-seeded for lying partly
+        outside the hull alone, only for its hand seen away from the wrist (the points nobody
+        explains near the elbow are the sleeve's bag: k50 f46 the forearm re-seeded into it,
+        wrist 12 -> 33 cm off); ``loose_bent``: an arm re-seeded toward its hand starts bent
+        toward it, the elbow nearest the current one, not straight along the shoulder-hand line
+        (:func:`~dancestream.stages.reseed.reseed_limbs`). Defaults False, True.
     knee_fold : float
         In loose clothes a knee lying more than ``knee_fold`` m behind its hip-ankle line (a
         thigh twisted half round under the robe carries the knee's hinge with it) is turned
@@ -411,7 +421,7 @@ class EllipsoidTracker(FoldStage):
         more than ``face_tol`` m from the pose's face, re-seed the whole body from it
         (:mod:`~dancestream.stages.head_first`), kept at ``face_reseed`` times the pose's score
         (0: off): a lost pose sits in the robe's torso and explains as much of the hull.
-        ``face_split`` (m; 0: off): no such re-seed when the face tracked near the predicted
+        ``face_split`` (m; default 0.1; 0: off): no such re-seed when the face tracked near the predicted
         one (the fit's face anchor) lies farther than this from the face at the hull's top
         (:func:`~dancestream.stages.head_first.faces_split`): two skin regions each taken for
         the face, and the one followed from frame to frame is no worse a witness than the top's
@@ -482,8 +492,8 @@ class EllipsoidTracker(FoldStage):
             label_radii=tuple(float(v) for v in g("label_radii", lk.LABEL_RADII)),
             loose_feet=bool(g("loose_feet", False)), loose_skin=bool(g("loose_skin", True)),
             face_reseed=float(g("face_reseed", 0.8)), face_tol=float(g("face_tol", 0.15)),
-            face_turn=bool(g("face_turn", False)), face_flip=bool(g("face_flip", False)), face_split=float(g("face_split", 0.0)),
-            loose_arm_outside=bool(g("loose_arm_outside", True)), loose_bent=bool(g("loose_bent", False)),
+            face_turn=bool(g("face_turn", False)), face_flip=bool(g("face_flip", False)), face_split=float(g("face_split", 0.1)),
+            loose_arm_outside=bool(g("loose_arm_outside", False)), loose_bent=bool(g("loose_bent", True)),
             hand_reseed=tuple(float(v) for v in g("hand_reseed", HAND_RESEED)),
             loose_label_core=float(g("loose_label_core", 1.0)), feet_lateral=float(g("feet_lateral", 0.05)),
             loose_hands=bool(g("loose_hands", True)), knee_fold=float(g("knee_fold", 0.02)),
