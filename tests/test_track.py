@@ -377,6 +377,47 @@ def test_torso_yaw_measures_a_turned_slice_and_pulls_the_fit(tracked3):
     assert np.allclose(0.5 * (o3[2] + o3[4]), 0.5 * (o[2] + o[4]))
 
 
+def test_arms_held_in_gates_the_plain_shoulder_heading(phantom_take, tracked3):
+    """Plain clothes: the hull's shoulder slice pulls the fit (``held_yaw``) only when both
+    predicted wrists are near the neck; with the arms out the step is unchanged."""
+    from dancestream.model import kinematics as kin
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import torso_yaw as ty
+
+    g, mot, frames, _ = phantom_take
+    st, static, model, last = tracked3
+    m = BodyModel.from_store(model)
+    W, o = m.frames(last["pose/joint_angle"], last["pose/joint_position"][0])
+    assert not ty.arms_held_in(m, W, o, 0.6)  # the phantom's arms hang at its sides
+    assert ty.arms_held_in(m, W, o, 10.0)
+    # both forearms turned so that their wrists end 3 cm from the neck: held in
+    W2, o2 = W.copy(), o.copy()
+    for i in (3, 5):
+        u = o[1] - o[i]
+        o2[i] = o[1] - u / np.linalg.norm(u) * (m.bone_length[i] + 0.03)
+        x = u / np.linalg.norm(u)
+        y = np.cross([0.0, 0.0, 1.0], x)
+        y /= np.linalg.norm(y)
+        W2[i] = np.column_stack([x, y, np.cross(x, y)])
+    arm = m.bone_length[[2, 4]] + m.bone_length[[3, 5]]
+    assert ty.arms_held_in(m, W2, o2, 0.04 / arm.min() + 1e-3)
+    one = W.copy(), o.copy()
+    one[0][3], one[1][3] = W2[3], o2[3]  # only the right arm in
+    assert not ty.arms_held_in(m, *one, 0.04 / arm.min() + 1e-3)
+    # the tracker: parsed, off by default, and a closed gate leaves the step bit-identical
+    ctx = _context(g, mot[0], N_FRAMES)
+    held = EllipsoidTracker(held_yaw=[0.6, 0.02, -0.04])
+    assert held.setup(ctx).held_yaw == (0.6, 0.02, -0.04) and static.held_yaw == ()
+    _, _, outs = drive(st, ctx, frames[:3])
+    _, _, outs_h = drive(held, ctx, frames[:3])
+    for k in ("pose/joint_angle", "pose/joint_position", "labels/part"):
+        assert np.array_equal(outs[-1][k], outs_h[-1][k]), k
+    # an open gate (every wrist counts as held in) turns the fit's shoulder line toward the slice
+    _, _, outs_o = drive(EllipsoidTracker(held_yaw=[100.0, 0.5, -0.04]), ctx, frames[:3])
+    assert not np.array_equal(outs[-1]["pose/joint_angle"], outs_o[-1]["pose/joint_angle"])
+    assert np.all(np.isfinite(kin.rotvec_to_matrix(outs_o[-1]["pose/joint_angle"])))
+
+
 def test_fit_kernels_match_the_per_section_formulas(phantom_take, tracked3, coarse3):
     from dancestream.model import kinematics as kin
     from dancestream.model import shape as shp

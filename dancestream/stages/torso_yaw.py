@@ -10,6 +10,8 @@ shoulder line and of the hip line, up to a half turn, which the predicted pose r
 * :func:`torso_yaws` — measured headings of the Body's shoulder line and the Waist's hip line.
 * :func:`line_yaw` — the heading of such a line in a posed model.
 * :func:`nearest_headings` — a measured axis's heading nearest a pose's (the half-turn ambiguity).
+* :func:`arms_held_in` — both hands near the neck (plain clothes: then the shoulder slice is the
+  chest's, and the fit's arms no longer tell the shoulder line).
 """
 from __future__ import annotations
 
@@ -69,6 +71,26 @@ def torso_yaws(pts: np.ndarray, model: BodyModel, W: np.ndarray, o: np.ndarray, 
             continue
         out[part] = axis
     return nearest_headings(out, o)
+
+
+#: Forearm parts (R, L) whose far ends are the wrists.
+_FOREARMS = (3, 5)
+
+
+def arms_held_in(model: BodyModel, W: np.ndarray, o: np.ndarray, share: float) -> bool:
+    """Whether both wrists of the posed model (frames ``W, o``) lie within ``share`` of their
+    arm's length (upper arm + forearm) of the neck (the Body's joint).
+
+    Arms held in (folded on the chest for a spin) leave the shoulder slice of the hull to the
+    chest and the shoulder caps, so its major axis gives the shoulder line; the fit itself does
+    not see the line then (its arms explain the hull in front of the chest with the chest turned
+    either way). Arms held out put their own points in the slice and tilt its axis."""
+    for i in _FOREARMS:
+        wrist = o[i] + W[i] @ np.array([model.bone_length[i], 0.0, 0.0])
+        arm = model.bone_length[kin.PARENT_INDEX[i]] + model.bone_length[i]
+        if not np.linalg.norm(wrist - o[1]) <= share * arm:
+            return False
+    return True
 
 
 def nearest_headings(yaw: np.ndarray, o: np.ndarray) -> np.ndarray:

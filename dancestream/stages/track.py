@@ -87,6 +87,10 @@ PLAIN_FIT = {"torso_guard": 1.0}
 #: Damping of the torso's prediction in plain clothes (not loose): a spin with the arms held on
 #: the chest leaves the torso's heading weakly seen, and 0.6 let it lag (see ``plain_velocity``).
 PLAIN_VELOCITY = 0.8
+#: Plain clothes: (share, weight, drop) of ``held_yaw``: with both predicted wrists within share
+#: of the arm's length of the neck, the shoulder and hip lines follow the hull's slices
+#: (fit.yaw_weight = weight; the shoulder slice ``drop`` m below the shoulder joints).
+HELD_YAW = (0.6, 0.02, -0.04)
 
 @dataclass
 class TrackerStatic:
@@ -133,6 +137,7 @@ class TrackerStatic:
     loose_label_core: float = 1.0  # loose clothes: final labels' containment from the cores with radii x this (0: the frame-0 labelling sections)
     face_reseed: float = 0.8  # loose clothes: re-seed the body from the face at the hull's top when the pose's face is elsewhere, kept at this share of the pose's score (0: off)
     knee_fold: float = 0.02  # loose clothes: a knee this far (m) behind its hip-ankle line is turned to the front of it (knee_side); negative: off
+    held_yaw: tuple = ()  # plain clothes: (share, weight, drop): arms held in (both predicted wrists within share of the arm's length of the neck), the shoulder and hip lines follow the hull's slices (torso_yaw; fit.yaw_weight = weight, the shoulder slice drop m below the shoulders); (): off
 
 
 #: Loose-clothes mode (see ``EllipsoidTracker``): section/core width ratio, fit overrides, torso velocity.
@@ -334,6 +339,19 @@ class EllipsoidTracker(FoldStage):
         300-frame plain tuning takes, failure frames main -> 0.8 with ``plain_capped`` and
         ``hand_min``: p41 34 -> 3, p43 24 -> 10, p45 8 -> 4, p47 27 -> 14 (0.7: 29, 12, 1, 22;
         the limbs at 0.8 too: 2, 19, 11, 9); validation p49 27 -> 0, p51 69 -> 56.
+    held_yaw : (share, weight, drop)
+        In plain clothes (not loose), when both predicted wrists lie within ``share`` of their
+        arm's length of the neck (arms held in, :func:`~dancestream.stages.torso_yaw.arms_held_in`),
+        the fit's shoulder and hip lines are pulled onto the headings of the hull's horizontal
+        slices (:func:`~dancestream.stages.torso_yaw.torso_yaws`, ``fit.yaw_weight`` = ``weight``,
+        the shoulder slice ``drop`` m below the shoulder joints): with the arms folded on the
+        chest the fit's arms explain the hull in front of it with the chest turned either way, and
+        the spine's twist is lost (p53, a spin with the chest turned 20-31 degrees ahead of the
+        hips, f62-130: the fit's shoulder line 20-33 degrees behind, the left elbow up to 24 cm
+        off), while the slice gives the line within a few degrees (p41, p51, p53: median 0.7-1.4,
+        max 6.3 degrees at ``drop`` -0.04). With the arms held out their points tilt the slice
+        (10-30 degrees), so it is not used then. () (default): off; :data:`HELD_YAW` is the tuned
+        setting.
     hand_min : float
         In plain clothes (not loose) a frame-0 skin region of fewer than ``hand_min`` voxels
         (at 1 cm; scaled with 1 / voxel^2) is not taken for a hand (default 30; 0: off): in
@@ -477,6 +495,7 @@ class EllipsoidTracker(FoldStage):
             hand_reseed=tuple(float(v) for v in g("hand_reseed", HAND_RESEED)),
             loose_label_core=float(g("loose_label_core", 1.0)), feet_lateral=float(g("feet_lateral", 0.05)),
             loose_hands=bool(g("loose_hands", True)), knee_fold=float(g("knee_fold", 0.02)),
+            held_yaw=tuple(float(v) for v in g("held_yaw", ())),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -604,6 +623,12 @@ class EllipsoidTracker(FoldStage):
             if static.yaw_start > 0 and np.isfinite(yaw[1]):
                 ang0, root0 = ty.turn_pose(m, ang0, root0, static.yaw_start * float(ty.wrap(yaw[1] - ty.line_yaw(o0, 1))))
                 W0, o0 = m.frames(ang0, root0)
+        elif not loose and static.held_yaw and ty.arms_held_in(m, W0, o0, static.held_yaw[0]):
+            # plain clothes, arms held in: the hull's shoulder slice is the chest's; the fit's
+            # arms no longer tell the shoulder line
+            yaw = ty.torso_yaws(pts, m, W0, o0)
+            yaw[1] = ty.torso_yaws(pts, m, W0, o0, drop=static.held_yaw[2])[1]
+            static = replace(static, fit=replace(static.fit, yaw_weight=static.held_yaw[1]))
         # skin anchors: gate around the predicted positions, score size and colour
         predicted = anchor_positions(m, W0, o0)
         prev_skin = np.asarray(prev["pose/skin_position"])
