@@ -350,8 +350,13 @@ class EllipsoidTracker(FoldStage):
         hips, f62-130: the fit's shoulder line 20-33 degrees behind, the left elbow up to 24 cm
         off), while the slice gives the line within a few degrees (p41, p51, p53: median 0.7-1.4,
         max 6.3 degrees at ``drop`` -0.04). With the arms held out their points tilt the slice
-        (10-30 degrees), so it is not used then. () (default): off; :data:`HELD_YAW` is the tuned
-        setting.
+        (10-30 degrees), so it is not used then. () (default): off. With :data:`HELD_YAW`
+        (300-frame plain takes, failure frames (longest) main -> this): p53 63 (59) -> 12 (8),
+        p43 10 (10) -> 10 (10), p41 3 (2) -> 5 (3), p47 14 (6) -> 17 (9), p51 56 (37) -> 76 (37):
+        the shoulder line is right in every take's spin (p47 -15, p51 +15 degrees -> within 5),
+        but a folded forearm fitted too far forward and low (p51's left wrist 8-10 cm, hands
+        unseen) ends about 1 cm further off with the chest turned right, over the 10 cm line.
+        Not on by default for that.
     hand_min : float
         In plain clothes (not loose) a frame-0 skin region of fewer than ``hand_min`` voxels
         (at 1 cm; scaled with 1 / voxel^2) is not taken for a hand (default 30; 0: off): in
