@@ -404,12 +404,13 @@ def test_arms_held_in_gates_the_plain_shoulder_heading(phantom_take, tracked3):
     one = W.copy(), o.copy()
     one[0][3], one[1][3] = W2[3], o2[3]  # only the right arm in
     assert not ty.arms_held_in(m, *one, 0.04 / arm.min() + 1e-3)
-    # the tracker: parsed, off by default, and a closed gate leaves the step bit-identical
+    # the tracker: parsed, on by default, and a closed gate leaves the step as with it off
+    from dancestream.stages.track import HELD_YAW
     ctx = _context(g, mot[0], N_FRAMES)
-    held = EllipsoidTracker(held_yaw=[0.6, 0.02, -0.04])
-    assert held.setup(ctx).held_yaw == (0.6, 0.02, -0.04) and static.held_yaw == ()
+    off = EllipsoidTracker(held_yaw=[])
+    assert off.setup(ctx).held_yaw == () and static.held_yaw == HELD_YAW
     _, _, outs = drive(st, ctx, frames[:3])
-    _, _, outs_h = drive(held, ctx, frames[:3])
+    _, _, outs_h = drive(off, ctx, frames[:3])
     for k in ("pose/joint_angle", "pose/joint_position", "labels/part"):
         assert np.array_equal(outs[-1][k], outs_h[-1][k]), k
     # an open gate (every wrist counts as held in) turns the fit's shoulder line toward the slice

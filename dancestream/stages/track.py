@@ -141,7 +141,7 @@ class TrackerStatic:
     loose_label_core: float = 1.0  # loose clothes: final labels' containment from the cores with radii x this (0: the frame-0 labelling sections)
     face_reseed: float = 0.8  # loose clothes: re-seed the body from the face at the hull's top when the pose's face is elsewhere, kept at this share of the pose's score (0: off)
     knee_fold: float = 0.02  # loose clothes: a knee this far (m) behind its hip-ankle line is turned to the front of it (knee_side); negative: off
-    held_yaw: tuple = ()  # plain clothes: (share, weight, drop): arms held in (both predicted wrists within share of the arm's length of the neck), the shoulder and hip lines follow the hull's slices (torso_yaw; fit.yaw_weight = weight, the shoulder slice drop m below the shoulders); (): off
+    held_yaw: tuple = HELD_YAW  # plain clothes: (share, weight, drop): arms held in (both predicted wrists within share of the arm's length of the neck), the shoulder and hip lines follow the hull's slices (torso_yaw; fit.yaw_weight = weight, the shoulder slice drop m below the shoulders); (): off
 
 
 #: Loose-clothes mode (see ``EllipsoidTracker``): section/core width ratio, fit overrides, torso velocity.
@@ -354,13 +354,13 @@ class EllipsoidTracker(FoldStage):
         hips, f62-130: the fit's shoulder line 20-33 degrees behind, the left elbow up to 24 cm
         off), while the slice gives the line within a few degrees (p41, p51, p53: median 0.7-1.4,
         max 6.3 degrees at ``drop`` -0.04). With the arms held out their points tilt the slice
-        (10-30 degrees), so it is not used then. () (default): off. With :data:`HELD_YAW`
-        (300-frame plain takes, failure frames (longest) main -> this): p53 63 (59) -> 12 (8),
-        p43 10 (10) -> 10 (10), p41 3 (2) -> 5 (3), p47 14 (6) -> 17 (9), p51 56 (37) -> 76 (37):
-        the shoulder line is right in every take's spin (p47 -15, p51 +15 degrees -> within 5),
+        (10-30 degrees), so it is not used then. Default :data:`HELD_YAW`; () off.
+        300-frame plain takes, failure frames (longest) without -> with: tuning p53 63 (59) ->
+        12 (8), p43 10 (10) -> 10 (10), p41 3 (2) -> 5 (3), p47 14 (6) -> 17 (9), p51 56 (37)
+        -> 76 (37); validation p57 51 (27) -> 27 (16), p55 0 -> 1 (1) (one frame at 10.5 cm).
+        The shoulder line is right in every take's spin (p47 -15, p51 +15 degrees -> within 5),
         but a folded forearm fitted too far forward and low (p51's left wrist 8-10 cm, hands
         unseen) ends about 1 cm further off with the chest turned right, over the 10 cm line.
-        Not on by default for that.
     hand_min : float
         In plain clothes (not loose) a frame-0 skin region of fewer than ``hand_min`` voxels
         (at 1 cm; scaled with 1 / voxel^2) is not taken for a hand (default 30; 0: off): in
@@ -464,7 +464,7 @@ class EllipsoidTracker(FoldStage):
 
     name = "track.ellipsoids"
     inputs = ("hull/occupancy", "colour/rgb", "colour/surface")
-    version = "7"  # 2: limb re-seed trigger 0.5, loose-clothes mode; 3: hand anchors gated and checked; 4: plain labels from arm cores (label_key); 5: skin model and face re-seeds in loose clothes; 6: plain: lost hands re-seed their arm, torso guard; loose: headings, feet weights, hip-line feet, core labels, hands within reach; 7: plain: torso damping 0.8, capped limb re-seeds, no speckle hand models; loose: knees turned to the front
+    version = "8"  # 2: limb re-seed trigger 0.5, loose-clothes mode; 3: hand anchors gated and checked; 4: plain labels from arm cores (label_key); 5: skin model and face re-seeds in loose clothes; 6: plain: lost hands re-seed their arm, torso guard; loose: headings, feet weights, hip-line feet, core labels, hands within reach; 7: plain: torso damping 0.8, capped limb re-seeds, no speckle hand models; loose: knees turned to the front; 8: plain: thighs' and shins' label starts, shoulder heading from the hull with the arms held in; loose: face anchor weighted by its residual, two faces block the face re-seed, arms re-seeded only toward a seen hand, bent
 
     def outputs(self, ctx: Context) -> dict[str, Var]:
         lab = dict(label_attrs())
@@ -528,7 +528,7 @@ class EllipsoidTracker(FoldStage):
             hand_reseed=tuple(float(v) for v in g("hand_reseed", HAND_RESEED)),
             loose_label_core=float(g("loose_label_core", 1.0)), feet_lateral=float(g("feet_lateral", 0.05)),
             loose_hands=bool(g("loose_hands", True)), knee_fold=float(g("knee_fold", 0.02)),
-            held_yaw=tuple(float(v) for v in g("held_yaw", ())),
+            held_yaw=tuple(float(v) for v in g("held_yaw", HELD_YAW)),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
