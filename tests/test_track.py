@@ -363,6 +363,10 @@ def test_torso_yaw_measures_a_turned_slice_and_pulls_the_fit(tracked3):
     disc = rng.uniform(-0.15, 0.15, (5000, 3))
     disc = disc[np.hypot(disc[:, 0], disc[:, 1]) < 0.15] + 0.5 * (o[2] + o[4]) - [0, 0, 0.02]
     assert np.isnan(ty.torso_yaws(disc, m, W, o)[1])
+    # the shoulders' slice at its own height (held_yaw): 10 cm above the slab it sees nothing,
+    # and the hips' slice is the default one
+    high = ty.torso_yaws(np.concatenate(pts), m, W, o, shoulder_drop=-0.08)
+    assert np.isnan(high[1]) and high[6] == yaw[6]
     # Gauss-Newton on the yaw term alone: one step turns the shoulder line onto the measurement
     H, g = np.zeros((36, 36)), np.zeros(36)
     ty.add_yaw_term(H, g, o, np.where(np.arange(11) == 1, true[1], np.nan), 1.0)

@@ -57,16 +57,18 @@ def slice_axis(pts: np.ndarray, centre: np.ndarray, z: float, half: float = 0.02
 
 
 def torso_yaws(pts: np.ndarray, model: BodyModel, W: np.ndarray, o: np.ndarray, min_ratio: float = 1.15,
-               drop: float = 0.02, radius: float = 0.25) -> np.ndarray:
+               drop: float = 0.02, radius: float = 0.25, shoulder_drop: float | None = None) -> np.ndarray:
     """Measured headings ``(11,)`` of the shoulder line (Body) and the hip line (Waist), NaN
     elsewhere or when the slice is too round (major/minor spread below ``min_ratio``).
 
-    The slices lie ``drop`` below the posed joints' mean height, centred on their midpoint;
-    of the two opposite headings of an axis, the one nearest the posed line's is returned."""
+    The slices lie ``drop`` below the posed joints' mean height (the shoulders' ``shoulder_drop``
+    when given), centred on their midpoint; of the two opposite headings of an axis, the one
+    nearest the posed line's is returned."""
     out = np.full(P, np.nan)
     for part, (r, l) in YAW_LINES.items():
         mid = 0.5 * (o[r] + o[l])
-        axis, ratio = slice_axis(pts, mid, float(mid[2]) - drop, radius=radius)
+        d = shoulder_drop if part == 1 and shoulder_drop is not None else drop
+        axis, ratio = slice_axis(pts, mid, float(mid[2]) - d, radius=radius)
         if not np.isfinite(axis) or ratio < min_ratio:
             continue
         out[part] = axis

@@ -659,8 +659,7 @@ class EllipsoidTracker(FoldStage):
         elif not loose and static.held_yaw and ty.arms_held_in(m, W0, o0, static.held_yaw[0]):
             # plain clothes, arms held in: the hull's shoulder slice is the chest's; the fit's
             # arms no longer tell the shoulder line
-            yaw = ty.torso_yaws(pts, m, W0, o0)
-            yaw[1] = ty.torso_yaws(pts, m, W0, o0, drop=static.held_yaw[2])[1]
+            yaw = ty.torso_yaws(pts, m, W0, o0, shoulder_drop=static.held_yaw[2])
             static = replace(static, fit=replace(static.fit, yaw_weight=static.held_yaw[1]))
         # skin anchors: gate around the predicted positions, score size and colour
         predicted = anchor_positions(m, W0, o0)
