@@ -278,12 +278,10 @@ def reseed_limbs(
             a2, r2 = ang.copy(), rt.copy()
             by_found = c in seen_hand and n_c == n_hand - 1
             bent = loose_bent and (a, c) in loose and c in far and c in _HANDS  # the only candidate: the seen hand's
-            if bent:  # a loose arm bent toward its hand, the elbow nearest where it was (a sleeve fills the hull)
+            if bent or by_found:  # bent toward its hand (loose: the elbow nearest where it was, a
+                # sleeve fills the hull; a found hand: the elbow where the hull is)
                 d0 = float(np.linalg.norm(model.skin_offset[c] - [model.bone_length[c], 0.0, 0.0]))
-                a2 = bent_towards(model, ang, rt, a, c, far[c], d0, hull)
-            elif by_found:  # bent toward the found hand, the elbow where the hull is
-                d0 = float(np.linalg.norm(model.skin_offset[c] - [model.bone_length[c], 0.0, 0.0]))
-                a2 = bent_towards(model, ang, rt, a, c, found[seen_hand[c][0]], d0, hull)
+                a2 = bent_towards(model, ang, rt, a, c, far[c] if bent else found[seen_hand[c][0]], d0, hull)
             elif turn is not None:
                 delta = np.zeros((P, 3))
                 delta[turn] = _turn_towards(W[turn][:, 0], d / np.linalg.norm(d))
