@@ -117,7 +117,7 @@ def test_colours_match_the_seen_surface(scene):
     assert np.mean(colour_error(rgb2, surf, grid) < 30) < np.mean(err < 30) - 0.15
 
 
-def test_exposure_balance_from_backgrounds(scene):
+def test_exposure_balance_between_views(scene):
     cams, grid, _, _, occ, _ = scene
     gains = np.linspace(0.75, 1.25, 8)[:, None] * np.ones(3)
     imgs, masks = render(cams, gains)
@@ -127,6 +127,41 @@ def test_exposure_balance_from_backgrounds(scene):
     e_bal = colour_error(bal[0], bal[1], grid)
     e_raw = colour_error(raw[0], raw[1], grid)
     assert np.mean(e_bal) < 0.8 * np.mean(e_raw)
+
+
+def test_balance_ignores_what_the_backgrounds_show(scene):
+    # equal exposures, but one camera's background shows another colour (it sees more of a bluer
+    # floor): balancing on the backgrounds tints that camera's colours; on the shared voxels not
+    cams, grid, imgs, masks, occ, bg = scene
+    odd, imgs = bg.copy(), imgs.copy()
+    odd[3] = (30, 90, 80)
+    imgs[3][~masks[3]] = (30, 90, 80)
+    bal = colour_surface(imgs, masks, occ, make_static(cams, grid, odd, balance=True))
+    raw = colour_surface(imgs, masks, occ, make_static(cams, grid, odd, balance=False))
+    assert np.mean(colour_error(bal[0], bal[1], grid)) < np.mean(colour_error(raw[0], raw[1], grid)) + 1.0
+
+
+def test_view_gains_recover_exposures_despite_unlike_views():
+    # cameras on a ring; voxels shared by neighbours agree up to the exposure ratio, those shared
+    # by cameras far apart show different colours (their two sides): the gains still come out
+    rng = np.random.default_rng(3)
+    C, N = 8, 4000
+    true = np.exp(rng.uniform(-0.2, 0.2, C))
+    albedo = rng.uniform(50, 200, (N, 3))
+    vox, cams, cols = [], [], []
+    for n in range(N):
+        c0 = n % C
+        for c in (c0, (c0 + 1) % C):
+            vox.append(n), cams.append(c), cols.append(albedo[n] * true[c])
+        if n % 4 == 0:  # the far side of the voxel, another colour
+            vox.append(n), cams.append((c0 + 4) % C), cols.append(rng.uniform(50, 200, 3))
+    order = np.argsort(cams, kind="stable")
+    vox, cams, cols = np.array(vox)[order], np.array(cams)[order], np.array(cols, np.float32)[order]
+    from dancestream.stages.colour_balance import view_gains
+    g = view_gains(vox, np.rint(cols), cams, C, N)
+    balanced = g * true
+    assert np.allclose(balanced / np.exp(np.mean(np.log(balanced))), 1.0, atol=0.015)
+    assert np.exp(np.mean(np.log(g))) == pytest.approx(1.0, abs=1e-4)
 
 
 def greenish_share(rgb, surf, margin: int = 20) -> float:

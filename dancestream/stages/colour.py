@@ -8,8 +8,9 @@ centre hits). The seen pixels' colours are the candidates, except pixels on the 
 border (within ``border`` pixels of the outline: mixed with the backdrop) and pixels whose
 chroma is within ``background_distance`` of the background's, scaled for shadow or exposure
 (the backdrop seen through a loose hull, or the shadowed floor inside a silhouette). Colours are
-exposure-balanced per camera (gains from the backgrounds and from each frame's backdrop), and
-the candidate closest to the candidates' mean is kept (the published rule). A voxel no camera
+balanced between the cameras (exposure gains that make the cameras agree on the voxels they share,
+:mod:`colour_balance`; the level follows each camera's exposure against its background) and the
+candidate closest to the candidates' mean is kept (the published rule). A voxel no camera
 sees within the tolerance takes the least-occluded camera's candidate (within
 ``fallback_tolerance``); one with no usable candidate at all takes the colour of the nearest
 coloured surface voxel (``fill``). The output grids are allocated lazily (only the pages written
@@ -26,6 +27,7 @@ from scipy.spatial import cKDTree
 
 from dancestream.engine.stage import Context, FrameStage, Var
 from dancestream.errors import GraphError
+from dancestream.stages.colour_balance import frame_exposure, view_gains
 from dancestream.stages.hull import zeros_lazy
 from dancestream.stages.projection import _rotation, project_camera_coords
 
@@ -42,7 +44,6 @@ class ColourStatic:
     cam_offset: np.ndarray  # (3C, 1) float32: camera coordinates of voxel index (0, 0, 0)
     background_crcb: np.ndarray  # (C, 2, H*W) float32
     background_luma: np.ndarray  # (C, H*W) float32
-    gain: np.ndarray  # (C, 3) float32 per-camera colour gains (1 without balancing)
     depth_tolerance: float
     fallback_tolerance: float
     border: int
@@ -92,17 +93,6 @@ def _surface_box(occ: np.ndarray, padded: np.ndarray | None = None) -> np.ndarra
     return occ & ~inner
 
 
-def background_gains(background: np.ndarray) -> np.ndarray:
-    """Per-camera RGB gains ``(C, 3)`` that bring each camera's backdrop to the cameras' median.
-
-    The backdrop is one material seen by all cameras, so differences in its median colour are
-    differences in exposure / white balance.
-    """
-    med = np.median(background.reshape(len(background), -1, 3).astype(np.float32), axis=1)
-    ref = np.median(med, axis=0)
-    return (ref[None, :] / np.maximum(med, 1.0)).astype(np.float32)
-
-
 def _crcb(rgb: np.ndarray) -> np.ndarray:
     """``(..., 2)`` Cr, Cb (offset removed) of float RGB ``(..., 3)``."""
     return rgb @ _YCRCB[1:].T
@@ -148,38 +138,17 @@ def make_static(cameras: list, grid, background: np.ndarray, depth_tolerance: fl
     """Precompute the colour stage's per-take tables."""
     C = len(cameras)
     bg = background.reshape(C, -1, 3).astype(np.float32)
-    gain = background_gains(background) if balance else np.ones((C, 3), np.float32)
     # R as rebuilt from the Rodrigues vector (as OpenCV); x_cam = R (lo + (ijk + 0.5) voxel) + T
     R = np.stack([_rotation(c) for c in cameras])
     centre0 = np.asarray(grid.lo, np.float64) + 0.5 * float(grid.voxel)
     offset = R @ centre0 + np.stack([np.asarray(c.T, np.float64).reshape(3) for c in cameras])
     static = ColourStatic(list(cameras), (R * float(grid.voxel)).reshape(3 * C, 3).astype(np.float32),
                         offset.reshape(3 * C, 1).astype(np.float32), np.ascontiguousarray(_crcb(bg).transpose(0, 2, 1)),
-                        bg @ _YCRCB[0], gain, float(depth_tolerance),
+                        bg @ _YCRCB[0], float(depth_tolerance),
                         max(float(fallback_tolerance), float(depth_tolerance)), int(border), float(background_distance),
                         bool(balance), bool(fill))
     static.backdrop = [backdrop_rows(b) for b in static.background_crcb]
     return static
-
-
-def _frame_gains(images: np.ndarray, masks: np.ndarray, static: "ColourStatic") -> np.ndarray:
-    """Exposure of each camera's frame relative to its background image, from the backdrop outside
-    the silhouette (a 1-in-16 sample; the upper quartile of the ratios, since shadows only darken)."""
-    C, H, W = masks.shape
-    if H % 4 == 0 and W % 4 == 0:  # every 4th pixel (cv2.resize: a strided numpy copy is slower)
-        sub = np.stack([cv2.resize(images[c], (W // 4, H // 4), interpolation=cv2.INTER_NEAREST) for c in range(C)])
-    else:
-        sub = images[:, ::4, ::4]
-    y = sub.reshape(C, -1, 3).astype(np.float32) @ _YCRCB[0]
-    yb = static.background_luma.reshape(C, H, W)[:, ::4, ::4].reshape(C, -1)
-    keep = ~masks[:, ::4, ::4].reshape(C, -1) & (yb > 20)
-    out = np.ones(C, np.float32)
-    for c in range(C):
-        r = y[c][keep[c]] / yb[c][keep[c]]
-        if len(r) >= 50:
-            q = (3 * len(r)) // 4
-            out[c] = np.clip(np.partition(r, q)[q], 0.25, 4.0)
-    return out
 
 
 _SPLAT = np.ones((2, 2), np.uint8)
@@ -290,7 +259,6 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
     cam_xyz += static.cam_offset
     cam_xyz = cam_xyz.reshape(C, 3, N)
     bkernel = np.ones((2 * static.border + 1,) * 2, np.uint8)
-    frame_gains = _frame_gains(images, masks, static) if static.balance else np.ones(C, np.float32)
     # candidates as (voxel, camera) pairs; per-camera tables are (C, N) so reductions over the
     # cameras run along contiguous rows
     pair_vox, pair_col = [], []
@@ -313,7 +281,7 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
             fg = np.flatnonzero(~_backdrop_like_rows(col, rows, static.background_distance))
             seen, col, sl_ = np.take(seen, fg), np.take(col, fg, axis=0), np.take(sl_, fg)
         pair_vox.append(seen)
-        pair_col.append(col * (static.gain[c] / frame_gains[c]))
+        pair_col.append(col)
         slack[c, seen] = sl_
     valid = slack <= static.depth_tolerance
     # voxels no camera sees within the tolerance: the least occluded camera's candidate
@@ -325,6 +293,11 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
     cols = np.concatenate(pair_col).reshape(-1, 3)
     cams_of = np.repeat(np.arange(C), [len(x) for x in pair_vox])
     use = np.flatnonzero(valid[cams_of, vox])
+    if static.balance:
+        # cameras balanced on the voxels they share; the level: their mean exposure over time
+        gains = view_gains(np.take(vox, use), np.take(cols, use, axis=0), np.take(cams_of, use), C, N)
+        gains /= np.exp(np.mean(np.log(frame_exposure(images, masks, static.background_luma))))
+        cols *= np.take(gains, cams_of)[:, None]
     vox_u = np.take(vox, use)
     n = np.bincount(vox_u, minlength=N)
     ninv = (1.0 / np.maximum(n, 1)).astype(np.float32)
@@ -377,14 +350,14 @@ class ClosestToMeanColour(FrameStage):
     background_distance : float
         Candidates whose (Cr, Cb) is closer than this to the background's are dropped (12; 0: off).
     balance : bool
-        Balance camera exposures (per-camera gains from the backgrounds, per-frame exposure).
+        Balance the cameras' exposure and white balance on the voxels they share (True).
     fill : bool
         Give surface voxels no camera sees usably the colour of a nearby coloured one (True).
     """
 
     name = "colour.closest_to_mean"
     inputs = ("frames/image", "silhouettes/mask", "hull/occupancy")
-    version = "1"
+    version = "2"  # 2: cameras balanced on the voxels they share, not on their backgrounds
 
     def __init__(self, **params: Any) -> None:
         known = {"depth_tolerance", "border", "background_distance", "balance", "fill"}
