@@ -226,10 +226,25 @@ def test_sweep_reseeds_a_lost_arm_without_its_own_candidates(phantom_take, track
     down, out, fwd = rs._sweep_directions(W, o, 4)[:3]
     assert abs(down @ out) < 1e-9 and abs(np.linalg.norm(fwd) - 1) < 1e-9 and out @ (o[4] - o[1]) > 0
     # no own candidates (max_fits=0): only the sweep can find the arm again
-    for sweep, found in ((0, False), (6, True)):
-        a2, r2, _, mask = rs.reseed_limbs(m, cpts, cw, ang, root, info, None, static.fit, max_fits=0, sweep=sweep)
+    for sweep, found, share in ((0, False, 0.0), (6, True, 0.0), (6, True, 1.0)):  # share: the gain is new points
+        a2, r2, _, mask = rs.reseed_limbs(m, cpts, cw, ang, root, info, None, static.fit, max_fits=0, sweep=sweep, new_share=share)
         err = np.linalg.norm(kin.joints_from_frames(*m.frames(a2, r2), m.bone_length) - mot[3], axis=1)
         assert bool(mask[4]) == found and (err.max() < 0.06) == found
+
+
+def test_limb_reseed_must_gain_points_nobody_explained():
+    from dancestream.stages import reseed as rs
+
+    before = np.array([0.0, 5.0, 1.0, 1.0, 1.0, 0.2, 4.0, 0, 0, 0, 0])
+    stolen = before.copy()
+    stolen[5], stolen[2] = 1.0, 0.3  # the forearm takes the other arm's points
+    found = before.copy()
+    found[5] = 1.0  # the forearm takes points nobody explained
+    assert rs.new_weight(before, stolen) == pytest.approx(0.1) and rs.new_weight(before, found) == pytest.approx(0.8)
+    # p57 f65 (in forearm weights): the limb 1.97 -> 2.20 with 0.05 new, a forearm folded onto
+    # the other arm: refused; p43 f162: 1.63 -> 1.96 with 0.25 new, the arm found again: kept
+    assert not rs.gain_is_new(1.97, 0.05, 1.1, 1.0) and rs.gain_is_new(1.97, 0.05, 1.1, 0.0)
+    assert rs.gain_is_new(1.63, 0.25, 1.1, 1.0)
 
 
 def test_loose_clothes_reseed_limbs_from_feet_and_hull_only(phantom_take, tracked3):

@@ -80,6 +80,19 @@ def bent_towards(model: BodyModel, angles: np.ndarray, root: np.ndarray, a: int,
     return ang
 
 
+def new_weight(before: np.ndarray, after: np.ndarray) -> float:
+    """Weight the parts explain together ``after`` (per part, ``(11,)``) beyond ``before``: what
+    a re-seeded limb gains less what the other parts lose to it."""
+    return float(np.sum(after) - np.sum(before))
+
+
+def gain_is_new(base: float, new: float, gain: float, new_share: float) -> bool:
+    """Whether a limb re-seed candidate's ``new`` weight (:func:`new_weight`) makes at least
+    ``new_share`` of the margin ``(gain - 1) * base`` it must beat its limb's current weight
+    ``base`` by (always with ``new_share`` <= 0)."""
+    return new_share <= 0 or new >= new_share * (gain - 1.0) * base
+
+
 def limb_reach(model: BodyModel, a: int, c: int, cut: float) -> float:
     """Radius about the joint of limb ``(a, c)`` holding every point within normalised distance
     ``cut`` of its cores (and the child's extra core), whatever the limb's angles."""
@@ -132,6 +145,7 @@ def reseed_limbs(
     loose_bent: bool = False,
     found: np.ndarray | None = None,
     found_tol: float = 0.05,
+    new_share: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
     """Detect limbs whose fit degraded and re-seed them.
 
@@ -179,6 +193,14 @@ def reseed_limbs(
     as the hand's anchor) is tried first and kept only when the fitted hand lands within ``found_tol`` m of it
     (:func:`~dancestream.stages.hand_check.hand_offsets`), no part of the arm lies mostly outside
     the hull, and the arm explains at least 0.9 of its current weight.
+
+    With ``new_share`` > 0, a candidate other than a found hand's is kept only when the weight
+    new to the body (explained by no part before, :func:`new_weight`: the limb's gain less what
+    the other parts lose to it) is at least ``new_share`` times the margin ``(gain - 1)`` times
+    the limb's current weight: the gain must be made of points nobody explained, not of the
+    neighbours'. With the hands unseen, a forearm turned toward what nobody explains near its
+    elbow folded onto the other arm's upper arm, explaining 1.12 times its weight with 0.05 of
+    it new (p57 f65: the wrist 4 -> 30 cm off for 16 frames).
 
     Returns angles, root, info and a ``(11,)`` uint8 mask of the re-seeded parts.
     """
@@ -268,6 +290,7 @@ def reseed_limbs(
             best = (limb_score(model, have, a, c, capped) * loose_keep / gain, ang, rt, info)
         active = np.zeros(P, dtype=bool)
         active[[a, c]] = True
+        have_sub = inlier_weight(part[sub], dist[sub], weight[sub], params.cutoff) if new_share > 0 else None
         for n_c, (turn, d, straight, unseen) in enumerate(cands):
             swept = n_c >= n_own
             if swept and best[1] is not ang:
@@ -311,6 +334,8 @@ def reseed_limbs(
                 if hull is not None and outside_share(model, W2, o2, hull)[[a, c]].max() > 0.5:
                     continue
             s2 = limb_score(model, h2, a, c, capped)
+            if new_share > 0 and not by_found and not gain_is_new(base, new_weight(have_sub, h2), gain, new_share):
+                continue  # the limb's gain is mostly its neighbours' points
             if s2 > (0.9 * base if by_found else gain * best[0]):
                 best = (s2, a2, r2, inf2)
         if best[1] is not ang:

@@ -91,6 +91,8 @@ PLAIN_VELOCITY = 0.8
 #: of the arm's length of the neck, the shoulder and hip lines follow the hull's slices
 #: (fit.yaw_weight = weight; the shoulder slice ``drop`` m below the shoulder joints).
 HELD_YAW = (0.6, 0.02, -0.04)
+#: Plain clothes: a re-seeded limb's gain margin must be this much new to the body (reseed_limbs' new_share).
+PLAIN_NEW = 1.0
 
 @dataclass
 class TrackerStatic:
@@ -118,6 +120,8 @@ class TrackerStatic:
     plain_fit: dict | None = None  # FitParams overrides for takes in plain clothes (not loose)
     plain_velocity: float | None = None  # velocity_torso for takes in plain clothes (not loose); None: velocity_torso
     plain_capped: bool = False  # plain clothes (not loose): limb re-seeds scored as with limb_capped
+    limb_new: float = 0.0  # new_share of reseed.reseed_limbs (0: off)
+    plain_new: float = 0.0  # plain clothes (not loose): limb_new
     hand_min: float = 0.0  # plain clothes (not loose): frame-0 skin regions below this many voxels (at 1 cm) are no hand model
     loose_velocity: float | None = None  # velocity_torso for takes in loose clothes
     hand_check: float = HAND_CHECK  # > 0: hand anchors kept only within this of the hands of a fit without them (m)
@@ -514,7 +518,7 @@ class EllipsoidTracker(FoldStage):
             velocity_torso=None if g("velocity_torso") is None else float(g("velocity_torso")),
             loose_fit=dict(g("loose_fit", LOOSE_FIT)), plain_fit=dict(g("plain_fit", PLAIN_FIT)), loose_velocity=float(g("loose_velocity", LOOSE_VELOCITY)),
             plain_velocity=_plain_velocity(g("plain_velocity"), g("velocity_torso")),
-            plain_capped=bool(g("plain_capped", True)), hand_min=float(g("hand_min", HAND_MIN)),
+            plain_capped=bool(g("plain_capped", True)), limb_new=float(g("limb_new", 0.0)), plain_new=float(g("plain_new", PLAIN_NEW)), hand_min=float(g("hand_min", HAND_MIN)),
             hand_check=float(g("hand_check", HAND_CHECK)), hand_refit=int(g("hand_refit", 0)),
             hand_trust=float(g("hand_trust", HAND_TRUST)),
             hand_gate=tuple(float(v) for v in g("hand_gate", HAND_GATE)),
@@ -742,7 +746,7 @@ class EllipsoidTracker(FoldStage):
                                                     capped=static.limb_capped, veto=static.anchor_veto,
                                                     unexplained_ratio=static.limb_unexplained, sweep=static.limb_sweep, lost_ratio=static.limb_lost,
                                                     feet_seen=seen, loose_ratio=static.loose_ratio, found=found,
-                                                    outside_arms=static.loose_arm_outside, loose_bent=static.loose_bent)
+                                                    outside_arms=static.loose_arm_outside, loose_bent=static.loose_bent, new_share=static.limb_new)
         for k in np.flatnonzero(lost >= 0):  # a found hand whose arm was re-seeded onto it is seen
             if reseeded[ANCHOR_PART[k]] and not np.all(np.isfinite(anchors[k])):
                 anchors[k], skin_size[k] = regions.centroid[lost[k]], regions.size[lost[k]]
@@ -799,6 +803,8 @@ def plain_static(static: TrackerStatic) -> TrackerStatic:
         static = replace(static, velocity_torso=static.plain_velocity)
     if static.plain_capped:
         static = replace(static, limb_capped=True)
+    if static.plain_new > 0:
+        static = replace(static, limb_new=static.plain_new)
     return static
 
 
