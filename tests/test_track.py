@@ -247,6 +247,28 @@ def test_limb_reseed_must_gain_points_nobody_explained():
     assert rs.gain_is_new(1.63, 0.25, 1.1, 1.0)
 
 
+def test_a_face_region_low_on_the_head_is_no_anchor(phantom_take, tracked3):
+    from dancestream.model.body import BodyModel
+    from dancestream.stages.track import face_on_head
+
+    _, _, frames, _ = phantom_take
+    st, static, model, last = tracked3
+    m = BodyModel.from_store(model)
+    off = m.skin_offset.copy()
+    for share, on in ((0.62, True), (0.79, False)):  # plain tuning faces; p51's face and neck
+        off[0, 0] = share * m.bone_length[0]
+        assert face_on_head(replace(m, skin_offset=off.copy()), 0.7) == on
+    off[0] = np.nan
+    assert face_on_head(replace(m, skin_offset=off), 0.7)  # no face model: nothing to drop
+    # the phantom's face centroid sits 1 cm below its head top: kept at the default reach, left
+    # out of the fit (and of the outputs) with a reach below it
+    kept = st.step(static, model, last, frames[3])
+    low = st.step(replace(static, face_reach=0.02), model, last, frames[3])
+    assert kept["pose/skin_size"][0] > 0 and np.all(np.isfinite(kept["pose/skin_position"][0]))
+    assert low["pose/skin_size"][0] == 0 and np.all(np.isnan(low["pose/skin_position"][0]))
+    assert np.array_equal(low["pose/skin_size"][1:], kept["pose/skin_size"][1:])
+
+
 def test_loose_clothes_reseed_limbs_from_feet_and_hull_only(phantom_take, tracked3):
     """In loose clothes a limb is re-seeded only on what the cloth cannot fake: a leg thrown
     off comes back to the foot seen near the floor, an arm to the hull it lies outside of; with

@@ -91,6 +91,9 @@ PLAIN_VELOCITY = 0.8
 #: of the arm's length of the neck, the shoulder and hip lines follow the hull's slices
 #: (fit.yaw_weight = weight; the shoulder slice ``drop`` m below the shoulder joints).
 HELD_YAW = (0.6, 0.02, -0.04)
+#: Plain clothes: the face anchor is left out of the fit when the frame-0 face region's centroid
+#: lies further than this share of the head's bone below the head top (``face_on_head``).
+FACE_REACH = 0.7
 #: Plain clothes: a re-seeded limb's gain margin must be this much new to the body (reseed_limbs' new_share).
 PLAIN_NEW = 1.0
 
@@ -122,6 +125,7 @@ class TrackerStatic:
     plain_capped: bool = False  # plain clothes (not loose): limb re-seeds scored as with limb_capped
     limb_new: float = 0.0  # new_share of reseed.reseed_limbs (0: off)
     plain_new: float = 0.0  # plain clothes (not loose): limb_new
+    face_reach: float = 0.0  # plain clothes (not loose): face_on_head's reach; the face anchor left out of the fit beyond it (0: off)
     hand_min: float = 0.0  # plain clothes (not loose): frame-0 skin regions below this many voxels (at 1 cm) are no hand model
     loose_velocity: float | None = None  # velocity_torso for takes in loose clothes
     hand_check: float = HAND_CHECK  # > 0: hand anchors kept only within this of the hands of a fit without them (m)
@@ -375,6 +379,17 @@ class EllipsoidTracker(FoldStage):
         In plain clothes (not loose) score limb re-seeds as with ``limb_capped`` (default
         True): uncapped, a forearm folded back onto its upper arm and swallowing its points
         out-scored the good fit of an arm whose hand was briefly unseen (p47 f202, 36 cm).
+    plain_new : float
+        In plain clothes (not loose) the ``new_share`` of limb re-seeds
+        (:func:`dancestream.stages.reseed.reseed_limbs`; default 1.0, 0: off; ``limb_new`` sets
+        it for every take): a candidate's gain margin must be made of points no part explained
+        (p57 f65: a forearm folded onto the other arm's upper arm, 0.05 of the 0.2 margin new).
+    face_reach : float
+        In plain clothes (not loose) the face anchor is left out (the fit, the re-seeds and
+        ``pose/skin_position``) when the frame-0 face region's centroid lies more than
+        ``face_reach`` (default 0.7; 0: off) of the head's bone below the head top
+        (:func:`face_on_head`): such a region takes in the bare neck, and its centroid does
+        not follow a leaning head (p51 f194-230).
     loose_ratio : float
         Loose-clothes mode when a limb's frame-0 labelling section (all its voxels, garment
         included) is more than ``loose_ratio`` (default 1.6; 0: never) times wider than its core
@@ -518,7 +533,8 @@ class EllipsoidTracker(FoldStage):
             velocity_torso=None if g("velocity_torso") is None else float(g("velocity_torso")),
             loose_fit=dict(g("loose_fit", LOOSE_FIT)), plain_fit=dict(g("plain_fit", PLAIN_FIT)), loose_velocity=float(g("loose_velocity", LOOSE_VELOCITY)),
             plain_velocity=_plain_velocity(g("plain_velocity"), g("velocity_torso")),
-            plain_capped=bool(g("plain_capped", True)), limb_new=float(g("limb_new", 0.0)), plain_new=float(g("plain_new", PLAIN_NEW)), hand_min=float(g("hand_min", HAND_MIN)),
+            plain_capped=bool(g("plain_capped", True)), limb_new=float(g("limb_new", 0.0)), plain_new=float(g("plain_new", PLAIN_NEW)),
+            face_reach=float(g("face_reach", FACE_REACH)), hand_min=float(g("hand_min", HAND_MIN)),
             hand_check=float(g("hand_check", HAND_CHECK)), hand_refit=int(g("hand_refit", 0)),
             hand_trust=float(g("hand_trust", HAND_TRUST)),
             hand_gate=tuple(float(v) for v in g("hand_gate", HAND_GATE)),
@@ -699,6 +715,8 @@ class EllipsoidTracker(FoldStage):
         for k, r in enumerate(pick):
             if r >= 0:
                 anchors[k], skin_size[k] = regions.centroid[r], regions.size[r]
+        if not loose and static.face_reach > 0 and not face_on_head(m, static.face_reach):
+            anchors[0], skin_size[0] = np.nan, 0.0  # the face region is mostly the neck's: no face anchor
         found = np.full((len(ANCHORS), 3), np.nan)  # hands seen far from the prediction: re-seed candidates
         lost = -np.ones(len(ANCHORS), dtype=np.int64)
         if static.hand_reseed and not loose:
@@ -782,6 +800,19 @@ class EllipsoidTracker(FoldStage):
             "pose/reseeded": reseeded,
             **vel,
         }
+
+
+def face_on_head(m: BodyModel, reach: float) -> bool:
+    """Whether the frame-0 face region's centroid (``m.skin_offset`` of the Head) lies within
+    ``reach`` of the head's bone below the head top. Plain tuning takes' faces sit at 0.60-0.63;
+    p51's region (1118 voxels, 2-4 times the others') takes in the bare neck, its centroid at 0.79
+    and 2.6 cm forward (others 5-6 cm): when the head leans, that centroid stays with the
+    neck, and the anchor held the head 15 degrees too upright (f194-230, the head top 11-20 cm
+    off; without the anchor 0 of 47 frames over 10 cm)."""
+    off = m.skin_offset[0]
+    if not np.all(np.isfinite(off)) or m.bone_length[0] <= 0:
+        return True
+    return bool(off[0] <= reach * m.bone_length[0])
 
 
 def _plain_velocity(plain: float | None, torso: float | None) -> float | None:
