@@ -94,8 +94,10 @@ HELD_YAW = (0.6, 0.02, -0.04)
 #: Plain clothes: the face anchor is left out of the fit when the frame-0 face region's centroid
 #: lies further than this share of the head's bone below the head top (``face_on_head``).
 FACE_REACH = 0.7
-#: Plain clothes: a re-seeded limb's gain margin must be this much new to the body (reseed_limbs' new_share).
-PLAIN_NEW = 1.0
+#: Plain clothes: a re-seeded limb's gain margin must be this much new to the body (reseed_limbs'
+#: new_share; 0: off). Off: at 1.0 p57 f65-80 is fixed, but the arms held differently later then
+#: stick in three other folded-arm runs (failures 27 (16) -> 40 (19)); p47 17 (9) -> 14 (7).
+PLAIN_NEW = 0.0
 
 @dataclass
 class TrackerStatic:
@@ -381,9 +383,12 @@ class EllipsoidTracker(FoldStage):
         out-scored the good fit of an arm whose hand was briefly unseen (p47 f202, 36 cm).
     plain_new : float
         In plain clothes (not loose) the ``new_share`` of limb re-seeds
-        (:func:`dancestream.stages.reseed.reseed_limbs`; default 1.0, 0: off; ``limb_new`` sets
-        it for every take): a candidate's gain margin must be made of points no part explained
+        (:func:`dancestream.stages.reseed.reseed_limbs`; default 0: off; ``limb_new`` sets it
+        for every take): a candidate's gain margin must be made of points no part explained
         (p57 f65: a forearm folded onto the other arm's upper arm, 0.05 of the 0.2 margin new).
+        At 1.0, 300-frame plain tuning takes: p47 failures 17 (9) -> 14 (7), p57 27 (16) -> 40
+        (19) (f65-80 fixed, three later folded-arm runs stuck instead), p51 76 (37) -> 72 (37)
+        (with ``face_reach`` unchanged, 19 (9)), the others unchanged.
     face_reach : float
         In plain clothes (not loose) the face anchor is left out (the fit, the re-seeds and
         ``pose/skin_position``) when the frame-0 face region's centroid lies more than
