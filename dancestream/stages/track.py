@@ -488,7 +488,7 @@ class EllipsoidTracker(FoldStage):
 
     name = "track.ellipsoids"
     inputs = ("hull/occupancy", "colour/rgb", "colour/surface")
-    version = "8"  # 2: limb re-seed trigger 0.5, loose-clothes mode; 3: hand anchors gated and checked; 4: plain labels from arm cores (label_key); 5: skin model and face re-seeds in loose clothes; 6: plain: lost hands re-seed their arm, torso guard; loose: headings, feet weights, hip-line feet, core labels, hands within reach; 7: plain: torso damping 0.8, capped limb re-seeds, no speckle hand models; loose: knees turned to the front; 8: plain: thighs' and shins' label starts, shoulder heading from the hull with the arms held in; loose: face anchor weighted by its residual, two faces block the face re-seed, arms re-seeded only toward a seen hand, bent
+    version = "9"  # 2: limb re-seed trigger 0.5, loose-clothes mode; 3: hand anchors gated and checked; 4: plain labels from arm cores (label_key); 5: skin model and face re-seeds in loose clothes; 6: plain: lost hands re-seed their arm, torso guard; loose: headings, feet weights, hip-line feet, core labels, hands within reach; 7: plain: torso damping 0.8, capped limb re-seeds, no speckle hand models; loose: knees turned to the front; 8: plain: thighs' and shins' label starts, shoulder heading from the hull with the arms held in; loose: face anchor weighted by its residual, two faces block the face re-seed, arms re-seeded only toward a seen hand, bent; 9: plain: no face anchor from a face region low on the head (face_on_head), limb re-seed gain check (plain_new, off)
 
     def outputs(self, ctx: Context) -> dict[str, Var]:
         lab = dict(label_attrs())
