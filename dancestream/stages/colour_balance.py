@@ -18,13 +18,13 @@ _LUMA = np.array([0.299, 0.587, 0.114], np.float32)
 
 
 def view_gains(vox: np.ndarray, cols: np.ndarray, cams: np.ndarray, n_cameras: int, n_voxels: int,
-               bin_width: float = 0.02, span: float = 1.0, min_pairs: int = 30,
+               bin_width: float = 0.04, span: float = 1.0, min_pairs: int = 30,
                min_share: float = 0.25, lo: float = 40.0, tolerance: float = 0.1, sample: int = 3) -> np.ndarray:
     """Per-camera exposure gains ``(C,)`` that make the cameras agree on the voxels they share.
 
     For every two cameras the log-ratio of their colours of a shared voxel peaks at the ratio of
     their gains (voxels whose colours differ because the cameras see different parts of them
-    scatter around it): the peak of its histogram, refined by the mean of the ratios near it, is
+    scatter around it): the peak of its histogram, refined by a mean shift (+-2 bins), is
     the pair's offset; the gains are the least-squares solution of all offsets, weighted by the
     pairs' counts near their peaks.
 
@@ -92,9 +92,11 @@ def view_gains(vox: np.ndarray, cols: np.ndarray, cams: np.ndarray, n_cameras: i
     smooth[:, 1:] += hist[:, :-1]
     smooth[:, :-1] += hist[:, 1:]
     peak = (np.argmax(smooth, axis=1) + 0.5) * bin_width - span  # (C*C,)
-    near = np.abs(x - peak[pair]) < 3 * bin_width
-    cnt = np.bincount(pair[near], minlength=C * C)
-    off = np.bincount(pair[near], weights=x[near], minlength=C * C) / np.maximum(cnt, 1)
+    off = peak
+    for _ in range(3):  # mean shift from the histogram's peak to the mode
+        near = np.abs(x - off[pair]) < 2 * bin_width
+        cnt = np.bincount(pair[near], minlength=C * C)
+        off = np.where(cnt > 0, np.bincount(pair[near], weights=x[near], minlength=C * C) / np.maximum(cnt, 1), off)
     links = np.flatnonzero((cnt >= min_pairs) & (cnt >= min_share * np.bincount(pair, minlength=C * C)))
     out = np.zeros(C)
     if len(links):
