@@ -164,6 +164,32 @@ def test_view_gains_recover_exposures_despite_unlike_views():
     assert np.exp(np.mean(np.log(g))) == pytest.approx(1.0, abs=1e-4)
 
 
+@pytest.mark.parametrize("seed,kimono", [(11, False), (12, True)], ids=["plain-11", "kimono-12"])
+def test_view_gains_match_the_synthetic_cameras_exposures(tmp_path_factory, monkeypatch, seed, kimono):
+    # the synthetic cameras' exposures are drawn from the take's seed (synth.take, stream 4: per
+    # camera uniform(0.85, 1.15) times a white balance, then the noise level); the gains that
+    # balance them are 1 / exposure up to a common factor. (The backgrounds' medians, the old
+    # rule, missed them by 9-20 % on average on 300-frame takes: cameras see more or less floor.)
+    import dancestream.stages.colour as colour
+    from dancestream.synth.take import _rng
+    s = synthetic_hull(tmp_path_factory, seed, kimono)
+    rv = _rng(seed, 4)
+    exposure = []
+    for _ in s["cams"]:
+        exposure.append(rv.uniform(0.85, 1.15) * (1.0 + rv.uniform(-0.02, 0.02, 3))[1])
+        rv.uniform(2.0, 3.0)
+    want = 1.0 / np.array(exposure)
+    want /= np.exp(np.mean(np.log(want)))
+    got = []
+    real = colour.view_gains
+    monkeypatch.setattr(colour, "view_gains", lambda *a, **k: got.append(real(*a, **k)) or got[-1])
+    static = make_static(s["cams"], s["grid"], s["bg"])
+    for f in range(len(s["images"])):
+        colour_surface(s["images"][f], s["masks"][f], s["occupancy"][f], static)
+    err = np.abs(np.log(np.array(got) / want))
+    assert len(got) == len(s["images"]) and err.mean() < 0.05 and err.max() < 0.10
+
+
 def greenish_share(rgb, surf, margin: int = 20) -> float:
     """Share of surface voxels with G > max(R, B) + margin (the true colours never are)."""
     c = rgb[surf].astype(int)
