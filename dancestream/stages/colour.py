@@ -293,12 +293,14 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
     cols = np.concatenate(pair_col).reshape(-1, 3)
     cams_of = np.repeat(np.arange(C), [len(x) for x in pair_vox])
     use = np.flatnonzero(valid[cams_of, vox])
+    vox_u = np.take(vox, use)
     if static.balance:
-        # cameras balanced on the voxels they share; the level: their mean exposure over time
-        gains = view_gains(np.take(vox, use), np.take(cols, use, axis=0), np.take(cams_of, use), C, N)
+        # cameras balanced on the voxels they share (every 3rd voxel, taken before the copies);
+        # the level: their mean exposure over time
+        some = np.compress(vox_u % 3 == 0, use)
+        gains = view_gains(np.take(vox, some), np.take(cols, some, axis=0), np.take(cams_of, some), C, N, sample=1)
         gains /= np.exp(np.mean(np.log(frame_exposure(images, masks, static.background_luma))))
         cols *= np.take(gains, cams_of)[:, None]
-    vox_u = np.take(vox, use)
     n = np.bincount(vox_u, minlength=N)
     ninv = (1.0 / np.maximum(n, 1)).astype(np.float32)
     d2 = np.zeros(len(use), dtype=np.float32)
