@@ -1,4 +1,4 @@
-"""Exposure and white balance of the cameras, measured on the dancer the cameras share.
+"""Exposure of the cameras, measured on the dancer the cameras share.
 
 Every camera sees the same Lambertian surfaces, so the colours two cameras give a voxel they
 both see differ mostly by their exposure. :func:`view_gains` finds per camera the gain that
@@ -41,16 +41,17 @@ def view_gains(vox: np.ndarray, cols: np.ndarray, cams: np.ndarray, n_cameras: i
         Log-ratios beyond +-span are not counted (gains differ by less than e).
     min_pairs : int
         Two cameras with fewer shared voxels near their peak give no offset.
-    lo : float
-        Channel levels below this do not count (coarse and noisy), nor those above 250 (clipped).
-    tolerance : float
-        Pairs whose offset the solution misses by more than this (log) are dropped and the
-        solution repeated (cameras far apart can share voxels whose sides they see differ).
-    sample : int
-        Only every sample-th voxel is used (speed; thousands of shared voxels are plenty).
     min_share : float
         Nor do two cameras whose peak holds less than this share of their shared voxels (cameras
         on opposite sides see different sides of their shared voxels).
+    lo : float
+        Channel levels below this do not count (coarse and noisy), nor those above 250 (clipped).
+    tolerance : float
+        While the solution misses a pair's offset by more than this (log), the worst such pair
+        is dropped and the solution repeated (cameras far apart share voxels whose sides they
+        see differ).
+    sample : int
+        Only every sample-th voxel is used (speed; thousands of shared voxels are plenty).
 
     Returns
     -------
