@@ -298,7 +298,7 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
         # cameras balanced on the voxels they share (every 3rd voxel, taken before the copies);
         # the level: their mean exposure over time
         some = np.compress(vox_u % 3 == 0, use)
-        gains = view_gains(np.take(vox, some), np.take(cols, some, axis=0), np.take(cams_of, some), C, N, sample=1)
+        gains = view_gains(np.take(vox, some), np.take(cols, some, axis=0), np.take(cams_of, some), C, N)
         gains /= np.exp(np.mean(np.log(frame_exposure(images, masks, static.background_luma))))
         cols *= np.take(gains, cams_of)[:, None]
     n = np.bincount(vox_u, minlength=N)

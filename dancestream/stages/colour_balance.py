@@ -19,7 +19,7 @@ _LUMA = np.array([0.299, 0.587, 0.114], np.float32)
 
 def view_gains(vox: np.ndarray, cols: np.ndarray, cams: np.ndarray, n_cameras: int, n_voxels: int,
                bin_width: float = 0.04, span: float = 1.0, min_pairs: int = 30,
-               min_share: float = 0.25, lo: float = 40.0, tolerance: float = 0.1, sample: int = 3) -> np.ndarray:
+               min_share: float = 0.25, lo: float = 40.0, tolerance: float = 0.1) -> np.ndarray:
     """Per-camera exposure gains ``(C,)`` that make the cameras agree on the voxels they share.
 
     For every two cameras the log-ratio of their colours of a shared voxel peaks at the ratio of
@@ -31,7 +31,8 @@ def view_gains(vox: np.ndarray, cols: np.ndarray, cams: np.ndarray, n_cameras: i
     Parameters
     ----------
     vox, cams : (P,) int
-        Voxel and camera of each candidate colour.
+        Voxel and camera of each candidate colour (a sample of the voxels is plenty: the colour
+        stage passes every 3rd).
     cols : (P, 3) float
         The candidates' RGB.
     n_cameras, n_voxels : int
@@ -50,8 +51,6 @@ def view_gains(vox: np.ndarray, cols: np.ndarray, cams: np.ndarray, n_cameras: i
         While the solution misses a pair's offset by more than this (log), the worst such pair
         is dropped and the solution repeated (cameras far apart share voxels whose sides they
         see differ).
-    sample : int
-        Only every sample-th voxel is used (speed; thousands of shared voxels are plenty).
 
     Returns
     -------
@@ -61,9 +60,6 @@ def view_gains(vox: np.ndarray, cols: np.ndarray, cams: np.ndarray, n_cameras: i
         per channel the dark levels leave too few samples).
     """
     C = n_cameras
-    if sample > 1:  # every sample-th voxel
-        keep = np.flatnonzero(vox % sample == 0)
-        vox, cols, cams = vox[keep], cols[keep], cams[keep]
     order = np.argsort(vox, kind="stable")
     v, c, cols = vox[order], cams[order], cols[order]
     logs = np.log(np.maximum(cols, 1.0))
