@@ -25,6 +25,12 @@ _LEAVES = set(range(len(kin.PARENT_INDEX))) - set(kin.PARENT_INDEX.tolist())
 HAND_ROWS: tuple[int, ...] = tuple(k for k, i in enumerate(ANCHOR_PART) if kin.PARENT_INDEX[i] >= 0 and int(i) in _LEAVES)
 
 
+def hand_distance(model: BodyModel, i: int) -> float:
+    """The frame-0 skin region's centroid's distance (m) from the far end of part ``i``'s bone (a
+    hand's from its wrist; NaN without a frame-0 region)."""
+    return float(np.linalg.norm(model.skin_offset[i] - np.array([model.bone_length[i], 0.0, 0.0])))
+
+
 def hand_offsets(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: np.ndarray) -> np.ndarray:
     """Distance ``(A,)`` (m) of each hand anchor from the sphere of radius ``d0`` about the
     wrist of frames ``(W, o)`` (``d0``: the frame-0 hand centroid's distance from the wrist);
@@ -35,9 +41,8 @@ def hand_offsets(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: np.nda
         s = model.skin_offset[i]
         if not (np.all(np.isfinite(anchors[k])) and np.all(np.isfinite(s))):
             continue
-        end = np.array([model.bone_length[i], 0.0, 0.0])
-        wrist = o[i] + W[i] @ end
-        out[k] = abs(float(np.linalg.norm(anchors[k] - wrist)) - float(np.linalg.norm(s - end)))
+        wrist = o[i] + W[i] @ np.array([model.bone_length[i], 0.0, 0.0])
+        out[k] = abs(float(np.linalg.norm(anchors[k] - wrist)) - hand_distance(model, i))
     return out
 
 

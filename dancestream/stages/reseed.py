@@ -15,7 +15,7 @@ import numpy as np
 from dancestream.model import kinematics as kin
 from dancestream.model.body import ANCHOR_PART, BodyModel
 from dancestream.stages.fitting import FitParams, apply_update, assign, fit_articulated
-from dancestream.stages.hand_check import hand_offsets
+from dancestream.stages.hand_check import hand_distance, hand_offsets
 from dancestream.stages.hull_terms import HullLookup, outside_share
 from dancestream.stages.torso_yaw import line_yaw, nearest_headings, wrap
 
@@ -216,7 +216,7 @@ def reseed_limbs(
         for k, i in enumerate(ANCHOR_PART):
             if np.all(np.isfinite(anchors[k])) and np.all(np.isfinite(model.skin_offset[i])):
                 wrist = o[i] + W[i][:, 0] * model.bone_length[i]
-                hand = np.linalg.norm(model.skin_offset[i] - np.array([model.bone_length[i], 0, 0]))
+                hand = hand_distance(model, i)
                 if np.linalg.norm(anchors[k] - wrist) > hand + 0.12:
                     far[int(i)] = anchors[k]
     seen_hand = {}  # part -> anchors with the found hand (for its candidate's fit)
@@ -303,8 +303,8 @@ def reseed_limbs(
             bent = loose_bent and (a, c) in loose and c in far and c in _HANDS  # the only candidate: the seen hand's
             if bent or by_found:  # bent toward its hand (loose: the elbow nearest where it was, a
                 # sleeve fills the hull; a found hand: the elbow where the hull is)
-                d0 = float(np.linalg.norm(model.skin_offset[c] - [model.bone_length[c], 0.0, 0.0]))
-                a2 = bent_towards(model, ang, rt, a, c, far[c] if bent else found[seen_hand[c][0]], d0, hull)
+                a2 = bent_towards(model, ang, rt, a, c, far[c] if bent else found[seen_hand[c][0]],
+                                  hand_distance(model, c), hull)
             elif turn is not None:
                 delta = np.zeros((P, 3))
                 delta[turn] = _turn_towards(W[turn][:, 0], d / np.linalg.norm(d))
