@@ -134,6 +134,9 @@ def status(store: Path, graph_path: Path | None) -> None:
         if "done" in root[g]:
             d = int(st.done(root, g).sum())
             click.echo(f"  {g:<12} {d:>6}/{n} done  ({root[g].attrs.get('stage', 'ingest')})")
+        elif "calibrated" in root[g]:
+            state = "calibrated" if bool(root[f"{g}/calibrated"][...]) else "not calibrated"
+            click.echo(f"  {g:<12} (per take, {state}, {root[g].attrs.get('stage', 'ingest')})")
         else:
             click.echo(f"  {g:<12} (static, {root[g].attrs.get('stage', 'ingest')})")
     try:

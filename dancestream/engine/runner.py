@@ -31,10 +31,13 @@ import numpy as np
 from dancestream.engine import store as st
 from dancestream.engine.graph import Graph
 from dancestream.engine.registry import create
-from dancestream.engine.stage import Context, FoldStage, FrameStage, Stage
+from dancestream.engine.stage import Context, FoldStage, FrameStage, Stage, Var
 from dancestream.errors import DanceError, GraphError, StoreError
 
 Progress = Callable[[dict], None]
+
+#: The flag the engine adds to a frame stage's static groups: its calibration is stored.
+CALIBRATED = Var((), "bool", attrs={"long_name": "calibration complete"})
 
 
 class StageFailed(DanceError):
@@ -48,6 +51,8 @@ class StagePlan:
     groups: list[str]
     todo: np.ndarray  # frame indices to compute
     recreated: bool = False
+    static_groups: list[str] = field(default_factory=list)
+    calibrate: list[int] | None = None  # a frame stage's calibration frames, when it is to do
 
     @property
     def name(self) -> str:
@@ -113,9 +118,11 @@ def make_plan(store: Any, graph: Graph, recompute: Iterable[str] = (), write: bo
     fold_groups: set[str] = set()  # groups a fold writes (frame stages run before folds: may not read them)
     for stage in stages:
         outs = dict(stage.outputs(ctx))
-        statics = dict(stage.static_outputs(ctx)) if isinstance(stage, FoldStage) else {}
         if not isinstance(stage, (FrameStage, FoldStage)):
             raise GraphError(f"stage {stage.name!r} is neither a FrameStage nor a FoldStage")
+        statics = dict(stage.static_outputs(ctx))
+        if isinstance(stage, FrameStage):  # a calibration is complete when its flag is set
+            statics.update({f"{g}/calibrated": CALIBRATED for g in {_group(k) for k in statics}})
         upstream = []
         for key in stage.inputs:
             g = _group(key)
@@ -173,7 +180,13 @@ def make_plan(store: Any, graph: Graph, recompute: Iterable[str] = (), write: bo
                 todo = np.arange(first, ctx.n_frames)
             else:
                 todo = np.flatnonzero(~ok)
-        plans.append(StagePlan(stage, fp, groups, todo, recreate and (want or bool(stale))))
+        calibrate = None
+        if isinstance(stage, FrameStage) and static_groups and len(todo):
+            if recreate or not all(bool(root[f"{g}/calibrated"][...]) for g in static_groups):
+                calibrate = sorted({int(f) for f in stage.calibration_frames(ctx)})
+                if not calibrate or not 0 <= calibrate[0] <= calibrate[-1] < ctx.n_frames:
+                    raise GraphError(f"stage {stage.name!r}: calibration frames {calibrate[:3]}... not in 0..{ctx.n_frames - 1}")
+        plans.append(StagePlan(stage, fp, groups, todo, recreate and (want or bool(stale)), static_groups, calibrate))
     if write and any(p.recreated or len(p.todo) == ctx.n_frames for p in plans):
         st.consolidate(store)
     return Plan(store, ctx, plans, graph.block)
@@ -205,6 +218,8 @@ def frame_block(store: str, stages: list[Stage], statics: list[Any], frames: lis
     secs: dict[str, float] = defaultdict(float)
     count: dict[str, int] = defaultdict(int)
     declared = {s.name: list(s.outputs(ctx)) for s in stages}
+    statics = [_with_calibration(s, static, root, ctx) if todo[s.name].intersection(frames) else static
+               for s, static in zip(stages, statics)]
     for f in frames:
         cache: dict[str, np.ndarray] = {}
         for stage, static in zip(stages, statics):
@@ -227,6 +242,48 @@ def frame_block(store: str, stages: list[Stage], statics: list[Any], frames: lis
                 st.mark_done(root, g, f)
             cache.update(out)
     return {"secs": dict(secs), "count": dict(count), "frames": list(frames)}
+
+
+def _with_calibration(stage: Stage, static: Any, root: Any, ctx: Context) -> Any:
+    """A frame stage's setup with its stored calibration attached (unchanged without one)."""
+    keys = list(stage.static_outputs(ctx)) if isinstance(stage, FrameStage) else []
+    if not keys:
+        return static
+    for g in sorted({_group(k) for k in keys}):
+        if not bool(root[f"{g}/calibrated"][...]):
+            raise StageFailed(f"stage {stage.name!r}: its calibration ('{g}') is not in the store; run the graph again")
+    return stage.calibrated(static, {k: np.asarray(root[k][...]) for k in keys})
+
+
+def calibrate_block(store: str, stages: list[FrameStage], statics: list[Any], frames: list[int], todo: dict[str, set[int]], ctx: Context) -> dict:
+    """Calibrate the last of ``stages`` on ``frames`` and store the result.
+
+    The stages before it first run on those frames what they have to do there (written and
+    flagged done, as in a frame block); then the last stage's ``calibrate`` reads its inputs
+    frame by frame, its values are written and its static groups flagged done.
+    """
+    stage, static = stages[-1], statics[-1]
+    result = frame_block(store, stages[:-1], statics[:-1], frames, todo, ctx)
+    root = st.ArrayCache(st.open_group(store, mode="r+"))
+    samples = ({k: st.read_frame(root, k, f) for k in stage.inputs} for f in frames)
+    t0 = time.perf_counter()
+    try:
+        values = stage.calibrate(_resolve(static), samples)
+    except DanceError:
+        raise
+    except Exception as e:  # noqa: BLE001 - name the stage
+        raise StageFailed(f"stage {stage.name!r} failed to calibrate on frames {frames[0]}..{frames[-1]}: {type(e).__name__}: {e}") from e
+    result["secs"][stage.name] = result["secs"].get(stage.name, 0.0) + time.perf_counter() - t0
+    keys = list(stage.static_outputs(ctx))
+    _check_outputs(stage, values, keys, frames[0])
+    for k in keys:
+        arr, v = root[k], np.asarray(values[k])
+        if v.shape != arr.shape or v.dtype != arr.dtype:
+            raise StoreError(f"{k}: calibration has shape {v.shape} {v.dtype}, store expects {arr.shape} {arr.dtype}")
+        arr[...] = v
+    for g in sorted({_group(k) for k in keys}):
+        root[f"{g}/calibrated"][...] = True
+    return result
 
 
 def fold_block(store: str, stage: FoldStage, static: Any, frames: list[int], ctx: Context) -> dict:
@@ -333,6 +390,31 @@ def _frame_task(store: str, stages: list[Stage], frames: list[int], todo: dict[s
     return frame_block(store, stages, [_resolve(s) for s in statics], frames, todo, ctx)
 
 
+def _calibrate_task(store: str, stages: list[FrameStage], frames: list[int], todo: dict[str, set[int]], ctx: Context, *statics: Any) -> dict:
+    return calibrate_block(store, stages, [_resolve(s) for s in statics], frames, todo, ctx)
+
+
+def _calibrate(plan: Plan, statics: dict[str, Any], pool: "_Pool", finished: Callable[[dict], None]) -> None:
+    """Run the frame stages' calibrations, in graph order, before any frame block.
+
+    A calibration runs the frame stages before it on its sample frames; those frames are then
+    done for them and leave their lists of frames to do.
+    """
+    frame_plans = [p for p in plan.stages if isinstance(p.stage, FrameStage)]
+    for i, p in enumerate(frame_plans):
+        if not p.calibrate:
+            continue
+        chain = frame_plans[: i + 1]
+        todo = {q.name: set(int(f) for f in q.todo).intersection(p.calibrate) for q in chain[:-1]}
+        todo[p.name] = set()
+        fut = pool.submit(f"calibrate:{p.name}", _calibrate_task, plan.store, [q.stage for q in chain], list(p.calibrate),
+                          todo, plan.ctx, *(statics.get(q.name) for q in chain))
+        finished(pool.result(pool.wait_any([fut])[0]))
+        for q in chain[:-1]:
+            q.todo = np.setdiff1d(q.todo, p.calibrate)
+        p.calibrate = None
+
+
 def _fold_task(store: str, stage: FoldStage, frames: list[int], ctx: Context, static: Any) -> dict:
     return fold_block(store, stage, _resolve(static), frames, ctx)
 
@@ -357,7 +439,6 @@ def run_plan(plan: Plan, scheduler: Any = None, workers: int | None = None, prog
         How many blocks the per-frame stages may run ahead of the fold (default: twice the
         worker threads, at least 2).
     """
-    tasks = build_tasks(plan)
     n = plan.ctx.n_frames
     done_count = {p.name: n - len(p.todo) for p in plan.stages}
     report = RunReport(plan, 0.0)
@@ -373,7 +454,7 @@ def run_plan(plan: Plan, scheduler: Any = None, workers: int | None = None, prog
             report.stage_seconds[name] = report.stage_seconds.get(name, 0.0) + result["secs"].get(name, 0.0)
             emit({"event": "advance", "stage": name, "done": done_count[name], "total": n})
 
-    if tasks:
+    if any(len(p.todo) for p in plan.stages):
         if scheduler is None or isinstance(scheduler, str):
             if scheduler not in (None, "threads", "sync"):
                 raise GraphError(f"unknown scheduler {scheduler!r}; use 'threads', 'sync' or a distributed Client")
@@ -382,7 +463,10 @@ def run_plan(plan: Plan, scheduler: Any = None, workers: int | None = None, prog
             pool = _ClientPool(scheduler)
         try:
             statics = {p.name: pool.setup(p.stage, plan.ctx) for p in plan.stages if len(p.todo)}
-            _stream(tasks, statics, pool, window or max(2, 2 * pool.slots), finished)
+            _calibrate(plan, statics, pool, finished)
+            tasks = build_tasks(plan)
+            if tasks:
+                _stream(tasks, statics, pool, window or max(2, 2 * pool.slots), finished)
         finally:
             pool.close()
     report.seconds = time.perf_counter() - t0

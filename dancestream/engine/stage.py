@@ -3,6 +3,9 @@
 A stage never touches Dask or Zarr. The engine hands it numpy arrays and writes what it returns.
 
 * A **frame stage** maps one frame's inputs to that frame's outputs (pure, any frame order).
+  It may also be *calibrated* once per take: ``calibrate`` maps the inputs of a sample of frames
+  (``calibration_frames``) to its ``static_outputs`` (e.g. the cameras' exposure gains), which
+  the engine stores before any frame is computed and hands back through ``calibrated``.
 * A **fold stage** is temporally dependent. ``init`` builds the model and frame 0's outputs;
   ``step`` maps (model, previous frame's outputs, this frame's inputs) to this frame's outputs.
   Everything carried from frame to frame *is* an output (stored), so a run resumes from the
@@ -107,6 +110,22 @@ class Stage:
 
 class FrameStage(Stage):
     kind = "frame"
+
+    def static_outputs(self, ctx: Context) -> dict[str, Var]:
+        """Per-take variables (no frame dimension) written once by ``calibrate``; default none."""
+        return {}
+
+    def calibration_frames(self, ctx: Context) -> list[int]:
+        """The frames whose inputs ``calibrate`` reads (only asked when there are static outputs)."""
+        return []
+
+    def calibrate(self, static: Any, samples: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+        """Per-take values ``{"group/var": array}`` from the inputs of the calibration frames."""
+        raise NotImplementedError
+
+    def calibrated(self, static: Any, values: dict[str, np.ndarray]) -> Any:
+        """The setup result with the stored calibration ``values`` attached (default: unchanged)."""
+        return static
 
     def compute(self, static: Any, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """One frame: ``{"group/var": array}`` in, ``{"group/var": array}`` out."""

@@ -9,7 +9,8 @@ border (within ``border`` pixels of the outline: mixed with the backdrop) and pi
 chroma is within ``background_distance`` of the background's, scaled for shadow or exposure
 (the backdrop seen through a loose hull, or the shadowed floor inside a silhouette). Colours are
 balanced between the cameras (exposure gains that make the cameras agree on the voxels they share,
-:mod:`colour_balance`; the level follows each camera's exposure against its background) and the
+:mod:`colour_balance`, measured once per take on frames spread over it; each frame's colours
+follow each camera's exposure against its own background) and the
 candidate closest to the candidates' mean is kept (the published rule). A voxel no camera
 sees within the tolerance takes the least-occluded camera's candidate (within
 ``fallback_tolerance``); one with no usable candidate at all takes the colour of the nearest
@@ -18,8 +19,8 @@ cost anything) and rows are gathered with ``np.take`` (faster than fancy indexin
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, replace
+from typing import Any, Iterable
 
 import cv2
 import numpy as np
@@ -51,6 +52,8 @@ class ColourStatic:
     balance: bool
     fill: bool = True
     backdrop: list | None = None  # per camera :func:`backdrop_rows` (made on first use)
+    gains: np.ndarray | None = None  # (C,) the take's exposure gains (:func:`take_gains`); None: per frame
+    sample_frames: tuple = ()  # the frames the stage's calibration reads
 
 
 def surface(occupancy: np.ndarray) -> np.ndarray:
@@ -211,47 +214,36 @@ def depth_slack(u: np.ndarray, v: np.ndarray, depth: np.ndarray, height: int,
     return idx, row * width + col, slack
 
 
-def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
-                   static: ColourStatic) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
-    """Colours of the surface voxels of one frame.
+@dataclass
+class Candidates:
+    """One frame's surface voxels and the colours the cameras give them."""
 
-    Parameters
-    ----------
-    images : (C, H, W, 3) uint8 RGB
-    masks : (C, H, W) bool
-        Silhouettes.
-    occupancy : (X, Y, Z) bool
-    static : ColourStatic
+    ijk: np.ndarray  # (3, N) float32 voxel indices of the surface voxels
+    flat: np.ndarray  # (N,) their flat indices in the grid
+    vox: np.ndarray  # (P,) surface voxel of each candidate (camera-major)
+    cols: np.ndarray  # (P, 3) float32 RGB
+    cams: np.ndarray  # (P,) camera
+    use: np.ndarray  # indices of the candidates used (seen within the tolerance, or the least occluded)
 
-    Returns
-    -------
-    rgb : (X, Y, Z, 3) uint8
-        Colour of each surface voxel, 0 elsewhere.
-    surf : (X, Y, Z) bool
-        Surface voxels.
-    info : dict
-        ``n_surface``, ``uncoloured`` (surface voxels no camera sees usably: with ``fill`` they
-        take the colour of the nearest coloured surface voxel within 8 voxels, else stay black).
-    """
-    occ = np.asarray(occupancy, dtype=bool)
+    @property
+    def n(self) -> int:
+        return int(self.ijk.shape[1])
+
+
+def candidates(images: np.ndarray, masks: np.ndarray, occ: np.ndarray, box: list[tuple[int, int]],
+               static: ColourStatic) -> Candidates:
+    """The surface voxels of ``occ`` within ``box`` (its occupied bounds) and their candidates."""
     X, Y, Z = occ.shape
-    rgb = zeros_lazy((X, Y, Z, 3), np.uint8)
-    surf = zeros_lazy(occ.shape, bool)
-    box = _bbox(occ)
-    if box is None:
-        return rgb, surf, {"n_surface": 0, "uncoloured": 0}
     sl = tuple(slice(a, b) for a, b in box)
     padded = np.pad(occ[sl], 1)
     sb = _surface_box(occ[sl], padded)
-    bshape = sb.shape
-    i, j, k = np.unravel_index(np.flatnonzero(sb), bshape)
+    i, j, k = np.unravel_index(np.flatnonzero(sb), sb.shape)
     N, C = len(i), len(static.cameras)
     ijk = np.empty((3, N), np.float32)  # voxel indices, one row per axis
     for a, (ix, (start, _)) in enumerate(zip((i, j, k), box)):
         ijk[a] = ix
         ijk[a] += start
     flat = ((i + box[0][0]) * Y + (j + box[1][0])) * Z + (k + box[2][0])
-    surf.reshape(-1)[flat] = True  # (touches only the pages holding surface voxels)
     H, W = images.shape[1:3]
     # camera coordinates of the voxel centres, all cameras in one product (3C, 3) @ (3, N) (rows
     # per camera and axis: the layout the loop reads)
@@ -293,14 +285,94 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
     cols = np.concatenate(pair_col).reshape(-1, 3)
     cams_of = np.repeat(np.arange(C), [len(x) for x in pair_vox])
     use = np.flatnonzero(valid[cams_of, vox])
+    return Candidates(ijk, flat, vox, cols, cams_of, use)
+
+
+def take_gains(frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], static: ColourStatic,
+               every: int = 1) -> np.ndarray:
+    """The cameras' exposure gains ``(C,)`` from the voxels they share over several frames.
+
+    Each frame's candidates are first divided by their camera's :func:`frame_exposure` (its
+    exposure against its own background, which follows the lighting and any exposure change
+    over time); :func:`view_gains` then pools the frames' shared voxels, so a camera's gain is
+    measured on many more voxels than one frame holds and does not jitter from frame to frame.
+
+    Parameters
+    ----------
+    frames : iterable of (images, masks, occupancy)
+        ``(C, H, W, 3)`` uint8, ``(C, H, W)`` bool, ``(X, Y, Z)`` bool.
+    static : ColourStatic
+    every : int
+        Use every ``every``-th surface voxel of each frame.
+
+    Returns
+    -------
+    (C,) float32
+        Gains with geometric mean 1; a frame's colours are balanced by ``gains / frame_exposure``.
+    """
+    C = len(static.cameras)
+    vox, cols, cams, n = [], [], [], 0
+    for images, masks, occ in frames:
+        occ = np.asarray(occ, dtype=bool)
+        box = _bbox(occ)
+        if box is None:
+            continue
+        cand = candidates(images, masks, occ, box, static)
+        some = np.compress(np.take(cand.vox, cand.use) % every == 0, cand.use)
+        c = np.take(cand.cams, some)
+        exposure = frame_exposure(images, masks, static.background_luma)
+        vox.append(np.take(cand.vox, some) + n)
+        cols.append(np.take(cand.cols, some, axis=0) / np.take(exposure, c)[:, None])
+        cams.append(c)
+        n += cand.n
+    if not vox:
+        return np.ones(C, np.float32)
+    return view_gains(np.concatenate(vox), np.concatenate(cols), np.concatenate(cams), C, n)
+
+
+def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
+                   static: ColourStatic) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+    """Colours of the surface voxels of one frame.
+
+    Parameters
+    ----------
+    images : (C, H, W, 3) uint8 RGB
+    masks : (C, H, W) bool
+        Silhouettes.
+    occupancy : (X, Y, Z) bool
+    static : ColourStatic
+        With ``gains`` (the take's, :func:`take_gains`) the colours are balanced with them;
+        without, with gains measured on this frame alone (every 3rd voxel).
+
+    Returns
+    -------
+    rgb : (X, Y, Z, 3) uint8
+        Colour of each surface voxel, 0 elsewhere.
+    surf : (X, Y, Z) bool
+        Surface voxels.
+    info : dict
+        ``n_surface``, ``uncoloured`` (surface voxels no camera sees usably: with ``fill`` they
+        take the colour of the nearest coloured surface voxel within 8 voxels, else stay black).
+    """
+    occ = np.asarray(occupancy, dtype=bool)
+    X, Y, Z = occ.shape
+    rgb = zeros_lazy((X, Y, Z, 3), np.uint8)
+    surf = zeros_lazy(occ.shape, bool)
+    box = _bbox(occ)
+    if box is None:
+        return rgb, surf, {"n_surface": 0, "uncoloured": 0}
+    cand = candidates(images, masks, occ, box, static)
+    ijk, flat, vox, cols, cams_of, use, N = cand.ijk, cand.flat, cand.vox, cand.cols, cand.cams, cand.use, cand.n
+    surf.reshape(-1)[flat] = True  # (touches only the pages holding surface voxels)
     vox_u = np.take(vox, use)
     if static.balance:
-        # cameras balanced on the voxels they share (every 3rd voxel, taken before the copies);
-        # the level: their mean exposure over time
-        some = np.compress(vox_u % 3 == 0, use)
-        gains = view_gains(np.take(vox, some), np.take(cols, some, axis=0), np.take(cams_of, some), C, N)
-        gains /= np.exp(np.mean(np.log(frame_exposure(images, masks, static.background_luma))))
-        cols *= np.take(gains, cams_of)[:, None]
+        exposure = frame_exposure(images, masks, static.background_luma)
+        gains = static.gains
+        if gains is None:  # this frame's own (every 3rd voxel, taken before the copies)
+            some = np.compress(vox_u % 3 == 0, use)
+            c = np.take(cams_of, some)
+            gains = view_gains(np.take(vox, some), np.take(cols, some, axis=0) / np.take(exposure, c)[:, None], c, len(exposure), N)
+        cols *= np.take(np.asarray(gains, np.float32) / exposure, cams_of)[:, None]
     n = np.bincount(vox_u, minlength=N)
     ninv = (1.0 / np.maximum(n, 1)).astype(np.float32)
     d2 = np.zeros(len(use), dtype=np.float32)
@@ -352,17 +424,22 @@ class ClosestToMeanColour(FrameStage):
     background_distance : float
         Candidates whose (Cr, Cb) is closer than this to the background's are dropped (12; 0: off).
     balance : bool
-        Balance the cameras' exposure and white balance on the voxels they share (True).
+        Balance the cameras' exposure on the voxels they share (True): once per take, on
+        ``calibration_frames`` frames spread over it (:func:`take_gains`, written to
+        ``colour_balance/gain``), each frame's colours then following every camera's exposure
+        against its own background.
     fill : bool
         Give surface voxels no camera sees usably the colour of a nearby coloured one (True).
+    calibration_frames : int
+        How many frames the take's gains are measured on (16).
     """
 
     name = "colour.closest_to_mean"
     inputs = ("frames/image", "silhouettes/mask", "hull/occupancy")
-    version = "2"  # 2: cameras balanced on the voxels they share, not on their backgrounds
+    version = "3"  # 2: cameras balanced on the voxels they share, not on their backgrounds; 3: once per take
 
     def __init__(self, **params: Any) -> None:
-        known = {"depth_tolerance", "border", "background_distance", "balance", "fill"}
+        known = {"depth_tolerance", "border", "background_distance", "balance", "fill", "calibration_frames"}
         bad = set(params) - known
         if bad:
             raise GraphError(f"colour.closest_to_mean: unknown parameter(s) {sorted(bad)}; known: {sorted(known)}")
@@ -379,7 +456,10 @@ class ClosestToMeanColour(FrameStage):
         fill = params.get("fill", True)
         if not isinstance(fill, bool):
             raise GraphError(f"colour.closest_to_mean: fill must be true or false, got {fill!r}")
-        p.update(border=border, balance=balance, fill=fill)
+        sample = params.get("calibration_frames", 16)
+        if isinstance(sample, bool) or not isinstance(sample, int) or not 1 <= sample <= 1000:
+            raise GraphError(f"colour.closest_to_mean: calibration_frames must be an integer in [1, 1000], got {sample!r}")
+        p.update(border=border, balance=balance, fill=fill, calibration_frames=sample)
         super().__init__(**p)
 
     def outputs(self, ctx: Context) -> dict[str, Var]:
@@ -392,8 +472,35 @@ class ClosestToMeanColour(FrameStage):
                                          "description": "occupied voxels with an empty 6-neighbour"}),
         }
 
+    def static_outputs(self, ctx: Context) -> dict[str, Var]:
+        return {
+            "colour_balance/gain": Var(("camera",), "float64",
+                                       attrs={"long_name": "exposure gain", "units": "1",
+                                              "description": "per camera, the take's gain that makes the cameras agree on the "
+                                                             "voxels they share (geometric mean 1; 1 without balance)"}),
+            "colour_balance/sample_frame": Var(("sample",), "int64", sizes={"sample": len(self.calibration_frames(ctx))},
+                                               attrs={"long_name": "frames the gains were measured on"}),
+        }
+
+    def calibration_frames(self, ctx: Context) -> list[int]:
+        n = min(ctx.n_frames, int(self.params["calibration_frames"]))
+        return sorted({int(f) for f in np.linspace(0, ctx.n_frames - 1, n).round()})
+
+    def calibrate(self, static: ColourStatic, samples: Iterable[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+        frames = ((np.asarray(x["frames/image"]), np.asarray(x["silhouettes/mask"], bool), np.asarray(x["hull/occupancy"], bool))
+                  for x in samples)
+        gains = take_gains(frames, static) if static.balance else np.ones(len(static.cameras))
+        return {"colour_balance/gain": np.asarray(gains, np.float64),
+                "colour_balance/sample_frame": np.asarray(static.sample_frames, np.int64)}
+
     def setup(self, ctx: Context) -> ColourStatic:
-        return make_static(ctx.cameras, ctx.grid, ctx.background, **self.params)
+        static = make_static(ctx.cameras, ctx.grid, ctx.background,
+                             **{k: v for k, v in self.params.items() if k != "calibration_frames"})
+        static.sample_frames = tuple(self.calibration_frames(ctx))
+        return static
+
+    def calibrated(self, static: ColourStatic, values: dict[str, np.ndarray]) -> ColourStatic:
+        return replace(static, gains=np.asarray(values["colour_balance/gain"], np.float32))
 
     def compute(self, static: ColourStatic, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         rgb, surf, _ = colour_surface(np.asarray(inputs["frames/image"]), np.asarray(inputs["silhouettes/mask"], bool),
