@@ -73,6 +73,7 @@ def _context(take: Path, background: np.ndarray, n_frames: int, grid: dict | Non
 
 def _stage_calls(stage: str, impl: str, ctx, data) -> tuple[Callable[[], Any], Callable[[int], Any]]:
     """``(setup, run_frame)`` of one stage implementation."""
+    from dancestream.engine.stage import calibrate_in_memory
     from dancestream.stages.reference import plain_colour, plain_hull, plain_silhouettes
     from dancestream.stages.colour import ClosestToMeanColour
     from dancestream.stages.hull import CarveHull
@@ -83,12 +84,15 @@ def _stage_calls(stage: str, impl: str, ctx, data) -> tuple[Callable[[], Any], C
         st = {"silhouette": ChromaSilhouette, "hull": CarveHull, "colour": ClosestToMeanColour}[stage]()
         holder: dict[str, Any] = {}
 
-        def setup():
-            holder["s"] = st.setup(ctx)
+        def inputs_of(f):
+            inputs = {"frames/image": imgs[f], "silhouettes/mask": masks[f], "hull/occupancy": occ[f]}
+            return {k: inputs[k] for k in st.inputs}
+
+        def setup():  # (with the per-take calibration, as the engine does before the frames)
+            holder["s"] = calibrate_in_memory(st, st.setup(ctx), ctx, inputs_of)
 
         def run(f):
-            inputs = {"frames/image": imgs[f], "silhouettes/mask": masks[f], "hull/occupancy": occ[f]}
-            return st.compute(holder["s"], {k: inputs[k] for k in st.inputs})
+            return st.compute(holder["s"], inputs_of(f))
 
         return setup, run
     if stage == "silhouette":
@@ -129,6 +133,7 @@ _W: dict[str, Any] = {}
 def _pool_init(take: str, inputs: str, grid: dict | None) -> None:
     import cv2
 
+    from dancestream.engine.stage import calibrate_in_memory
     from dancestream.stages.colour import ClosestToMeanColour
     from dancestream.stages.hull import CarveHull
     from dancestream.stages.silhouette import ChromaSilhouette
@@ -137,7 +142,9 @@ def _pool_init(take: str, inputs: str, grid: dict | None) -> None:
     data = dict(np.load(inputs))
     ctx = _context(Path(take), data["background"], len(data["images"]), grid)
     stages = [ChromaSilhouette(), CarveHull(), ClosestToMeanColour()]
-    _W.update(images=data["images"], stages=stages, statics=[s.setup(ctx) for s in stages])
+    inputs = {"frames/image": data["images"], "silhouettes/mask": data["masks"], "hull/occupancy": data["occupancy"]}
+    statics = [calibrate_in_memory(s, s.setup(ctx), ctx, lambda f, s=s: {k: inputs[k][f] for k in s.inputs}) for s in stages]
+    _W.update(images=data["images"], stages=stages, statics=statics)
 
 
 def _pool_frame(f: int) -> int:

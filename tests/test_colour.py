@@ -188,6 +188,13 @@ def test_view_gains_match_the_synthetic_cameras_exposures(tmp_path_factory, monk
         colour_surface(s["images"][f], s["masks"][f], s["occupancy"][f], static)
     err = np.abs(np.log(np.array(got) / want))
     assert len(got) == len(s["images"]) and err.mean() < 0.05 and err.max() < 0.10
+    # the take's gains (the stage's calibration: every frame's shared voxels pooled) are closer
+    # still, and are what balances every frame (per frame only each camera's exposure against
+    # its background, which follows the lighting, is applied on top)
+    frames = zip(s["images"], s["masks"], s["occupancy"])
+    take = colour.take_gains(frames, static)
+    take_err = np.abs(np.log(take / want))
+    assert take_err.mean() < 0.02 and take_err.max() < 0.04 and take_err.max() < err.max()
 
 
 def greenish_share(rgb, surf, margin: int = 20) -> float:

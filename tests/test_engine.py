@@ -207,3 +207,68 @@ def test_templates_do_not_grow_a_task_per_frame(store):
         assert enc["occ"]["chunks"][0] == 1 and enc["done"]["chunks"] == (1,)
         sizes.append(sum(len(ds[v].data.__dask_graph__()) for v in ("occ", "done")))
     assert sizes[0] == sizes[1] <= 4, sizes
+
+
+class _Levelled(FrameStage):
+    """A frame stage calibrated once per take: each frame's mask count against the sample's mean."""
+
+    name = "test.levelled"
+    inputs = ("tmask/mask",)
+    calls: list[list[int]] = []
+
+    def outputs(self, ctx):
+        return {"tlevel/excess": Var((), "float64")}
+
+    def static_outputs(self, ctx):
+        return {"tlevel_cal/mean": Var((), "float64")}
+
+    def calibration_frames(self, ctx):
+        return [0, 3, 6]
+
+    def calibrate(self, static, samples):
+        counts = [float(x["tmask/mask"].sum()) for x in samples]
+        _Levelled.calls.append(counts)
+        return {"tlevel_cal/mean": np.float64(np.mean(counts))}
+
+    def calibrated(self, static, values):
+        return float(values["tlevel_cal/mean"])
+
+    def compute(self, static, inputs):
+        assert isinstance(static, float), "the stored calibration is attached before compute"
+        return {"tlevel/excess": np.float64(inputs["tmask/mask"].sum() - static)}
+
+
+def test_frame_stage_calibrated_once_per_take_before_its_frames(store):
+    register("test.levelled", _Levelled)
+    g = parse_graph({"volume": {"voxel": 0.05}, "engine": {"block": 2},
+                     "stage": [{"plugin": "test.bright"}, {"plugin": "test.levelled"}]})
+    _Levelled.calls = []
+    rep = run_graph(store, g)
+    # the calibration ran the upstream stage on its frames; those were not computed twice
+    assert rep.stage_frames["test.bright"] == 7 and rep.stage_frames["test.levelled"] == 7
+    assert len(_Levelled.calls) == 1
+    root = zarr.open_group(str(store), mode="r+")
+    counts = np.asarray(root["tmask/mask"][:]).sum(axis=(1, 2, 3)).astype(float)
+    assert float(root["tlevel_cal/mean"][...]) == pytest.approx(counts[[0, 3, 6]].mean())
+    assert bool(root["tlevel_cal/calibrated"][...])
+    excess = np.asarray(root["tlevel/excess"][:])
+    np.testing.assert_allclose(excess, counts - counts[[0, 3, 6]].mean())
+    # resume after lost frames: the stored calibration is used, not measured again
+    for f in (1, 4):
+        root["tlevel/done"][f] = False
+        root["tlevel/excess"][f] = 0.0
+    rep = run_graph(store, g)
+    assert rep.stage_frames == {"test.levelled": 2} and len(_Levelled.calls) == 1
+    np.testing.assert_array_equal(np.asarray(root["tlevel/excess"][:]), excess)
+    # a calibration killed before its flag was set is made again
+    root["tlevel_cal/calibrated"][...] = False
+    root["tlevel/done"][2] = False
+    run_graph(store, g)
+    assert len(_Levelled.calls) == 2
+    # recomputing upstream recalibrates on the new masks
+    g10 = parse_graph({"volume": {"voxel": 0.05}, "engine": {"block": 2},
+                       "stage": [{"plugin": "test.bright", "params": {"offset": 10}}, {"plugin": "test.levelled"}]})
+    run_graph(store, g10, recompute=["test.bright"])
+    assert len(_Levelled.calls) == 3
+    counts10 = np.asarray(root["tmask/mask"][:]).sum(axis=(1, 2, 3)).astype(float)
+    assert float(root["tlevel_cal/mean"][...]) == pytest.approx(counts10[[0, 3, 6]].mean())

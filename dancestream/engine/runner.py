@@ -8,6 +8,9 @@ Plan (pure bookkeeping, then templates):
 
 Tasks (a list linear in the number of frames, run by :func:`run_plan`):
   * each stage's one-time setup, shared by its tasks (on a cluster: once per worker);
+  * ``calibrate:<stage>``: a frame stage's per-take calibration (its ``static_outputs``), before
+    any frame block: the frame stages before it run on its sample frames, then the values are
+    stored and flagged ``<group>/calibrated``; frame blocks read them back from the store;
   * ``frames-b``: all frame stages over block ``b`` of frames, in graph order, each frame's
     outputs written and flagged done before the next; blocks run in parallel;
   * ``fold:<stage>-b``: the fold over block ``b``, after block ``b - 1`` of the same fold and

@@ -17,7 +17,7 @@ leading ``frame`` dimension that is *not* listed in :class:`Var.dims`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Mapping
+from typing import Any, Callable, ClassVar, Mapping
 
 import numpy as np
 
@@ -152,3 +152,13 @@ class FoldStage(Stage):
     ) -> dict[str, np.ndarray]:
         """Frame t >= 1 from the model, frame t-1's outputs and frame t's inputs."""
         raise NotImplementedError
+
+
+def calibrate_in_memory(stage: Stage, static: Any, ctx: Context, inputs_of: Callable[[int], dict[str, np.ndarray]]) -> Any:
+    """A frame stage's setup calibrated on its calibration frames without a store (benches,
+    scripts); ``inputs_of(frame)`` gives a frame's inputs. Other stages' setups are returned as
+    they are."""
+    if not isinstance(stage, FrameStage) or not stage.static_outputs(ctx):
+        return static
+    values = stage.calibrate(static, (inputs_of(f) for f in stage.calibration_frames(ctx)))
+    return stage.calibrated(static, values)
