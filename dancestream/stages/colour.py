@@ -135,7 +135,7 @@ def _backdrop_like_rows(rgb: np.ndarray, rows: np.ndarray, distance: float,
     return er * er + eb * eb < distance * distance
 
 
-def make_static(cameras: list, grid, background: np.ndarray, depth_tolerance: float = 0.03,
+def make_static(cameras: list, grid, background: np.ndarray, depth_tolerance: float = 0.02,
                 fallback_tolerance: float = 0.1, border: int = 1, background_distance: float = 12.0,
                 balance: bool = True, fill: bool = True) -> ColourStatic:
     """Precompute the colour stage's per-take tables."""
@@ -288,8 +288,7 @@ def candidates(images: np.ndarray, masks: np.ndarray, occ: np.ndarray, box: list
     return Candidates(ijk, flat, vox, cols, cams_of, use)
 
 
-def take_gains(frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], static: ColourStatic,
-               every: int = 1) -> np.ndarray:
+def take_gains(frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], static: ColourStatic) -> np.ndarray:
     """The cameras' exposure gains ``(C,)`` from the voxels they share over several frames.
 
     Each frame's candidates are first divided by their camera's :func:`frame_exposure` (its
@@ -302,8 +301,6 @@ def take_gains(frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], stat
     frames : iterable of (images, masks, occupancy)
         ``(C, H, W, 3)`` uint8, ``(C, H, W)`` bool, ``(X, Y, Z)`` bool.
     static : ColourStatic
-    every : int
-        Use every ``every``-th surface voxel of each frame.
 
     Returns
     -------
@@ -318,11 +315,10 @@ def take_gains(frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], stat
         if box is None:
             continue
         cand = candidates(images, masks, occ, box, static)
-        some = np.compress(np.take(cand.vox, cand.use) % every == 0, cand.use)
-        c = np.take(cand.cams, some)
+        c = np.take(cand.cams, cand.use)
         exposure = frame_exposure(images, masks, static.background_luma)
-        vox.append(np.take(cand.vox, some) + n)
-        cols.append(np.take(cand.cols, some, axis=0) / np.take(exposure, c)[:, None])
+        vox.append(np.take(cand.vox, cand.use) + n)
+        cols.append(np.take(cand.cols, cand.use, axis=0) / np.take(exposure, c)[:, None])
         cams.append(c)
         n += cand.n
     if not vox:
