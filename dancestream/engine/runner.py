@@ -263,7 +263,7 @@ def calibrate_block(store: str, stages: list[FrameStage], statics: list[Any], fr
 
     The stages before it first run on those frames what they have to do there (written and
     flagged done, as in a frame block); then the last stage's ``calibrate`` reads its inputs
-    frame by frame, its values are written and its static groups flagged done.
+    frame by frame; its values are written, then its static groups flagged ``calibrated``.
     """
     stage, static = stages[-1], statics[-1]
     result = frame_block(store, stages[:-1], statics[:-1], frames, todo, ctx)
@@ -271,7 +271,7 @@ def calibrate_block(store: str, stages: list[FrameStage], statics: list[Any], fr
     samples = ({k: st.read_frame(root, k, f) for k in stage.inputs} for f in frames)
     t0 = time.perf_counter()
     try:
-        values = stage.calibrate(_resolve(static), samples)
+        values = stage.calibrate(static, samples)
     except DanceError:
         raise
     except Exception as e:  # noqa: BLE001 - name the stage
