@@ -870,6 +870,61 @@ def test_lost_hands_are_found_within_the_arms_reach(phantom_take):
     assert np.isnan(lh.far_hands(m, W2, o2, lost, gone, fr["colour/rgb"], g, idx, skm, **kw)[1:]).all()
 
 
+def test_a_lost_hand_does_not_take_the_other_arms_hand(phantom_take):
+    """Where the arms cross, the other hand may lie within a lost hand's reach: with ``cross``
+    the far-hands search does not take a region better explained by the other arm (nearer its
+    predicted hand, or its anchor) for the lost one, and two lost hands share the regions out
+    jointly; without it the first lost hand took the other's."""
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import labelling as lb
+    from dancestream.stages import lost_hands as lh
+    from dancestream.stages.fitting import apply_update
+    from dancestream.stages.skin import NEAR_PRIOR, SkinModel
+
+    g, mot, frames, _ = phantom_take
+    st = EllipsoidTracker(skin_model=True)
+    _, model, outs = drive(st, _context(g, mot[0], N_FRAMES), frames[:4])
+    m, skm = BodyModel.from_store(model), SkinModel.from_array(model["model/skin_model"])
+    last, fr = outs[-1], frames[3]
+    idx = lb.occupied_voxels(fr["hull/occupancy"])
+    seen = last["pose/skin_position"]
+    ang, root = last["pose/joint_angle"], last["pose/joint_position"][0]
+    W, o = m.frames(ang, root)
+    delta = np.zeros((11, 3))
+    delta[2] = W[1][:, 2] * np.deg2rad(70.0)  # the right arm turned down: its hand far from the pose's
+    a2, r2 = apply_update(ang, root, W, np.zeros(3), delta)
+    W2, o2 = m.frames(a2, r2)
+    # ... and predicted across the body (the arms crossing): the left hand lies within its reach
+    o2[2:4] += (seen[2] - o2[2]) * [0.0, 0.6, 0.0]
+    assert np.linalg.norm(seen[2] - o2[2]) < m.bone_length[2] + m.bone_length[3]
+    # the right hand unseen (hidden in its sleeve): only the left hand's region is left
+    surf = fr["colour/surface"].copy()
+    near = np.linalg.norm(g.centres(idx) - seen[1], axis=1) < 0.12
+    surf[tuple(idx[near].T)] = False
+    lost = seen.copy()
+    lost[1:] = np.nan
+    kw = dict(prior=NEAR_PRIOR, max_cost=50.0)  # loose: any region of about a hand's size and colour
+    loose = lh.far_hands(m, W2, o2, lost, surf, fr["colour/rgb"], g, idx, skm, **kw)
+    assert np.linalg.norm(loose[1] - seen[2]) < 0.03 and np.isnan(loose[2]).all()  # the failure guarded against
+    safe = lh.far_hands(m, W2, o2, lost, surf, fr["colour/rgb"], g, idx, skm, cross=True, **kw)
+    assert np.isnan(safe[1]).all() and np.linalg.norm(safe[2] - seen[2]) < 0.03
+    # a region beyond the forearm and hand's reach of the lost arm's predicted elbow is not its hand
+    d0 = np.linalg.norm(m.skin_offset[3] - [m.bone_length[3], 0.0, 0.0])
+    beyond = np.linalg.norm(seen[2] - o2[3]) - m.bone_length[3] - d0
+    assert beyond > 0.05
+    assert np.isnan(lh.far_hands(m, W2, o2, lost, surf, fr["colour/rgb"], g, idx, skm, elbow_reach=beyond - 0.05, **kw)[1]).all()
+    assert np.isfinite(lh.far_hands(m, W2, o2, lost, surf, fr["colour/rgb"], g, idx, skm, elbow_reach=beyond + 0.05, **kw)[1]).all()
+    # the left hand seen at its anchor, its arm predicted elsewhere: the anchor alone keeps the
+    # right hand off its region (the gap around other anchors off: face_gap -1)
+    one = lost.copy()
+    one[2] = seen[2]
+    W3, o3 = W2.copy(), o2.copy()
+    o3[4:6] += [0.0, 1.0, 0.0]
+    kw.update(face_gap=-1.0)
+    assert np.isfinite(lh.far_hands(m, W3, o3, one, surf, fr["colour/rgb"], g, idx, skm, **kw)[1]).all()
+    assert np.isnan(lh.far_hands(m, W3, o3, one, surf, fr["colour/rgb"], g, idx, skm, cross=True, **kw)[1]).all()
+
+
 def test_knee_folded_backwards_under_a_robe_is_turned_to_the_front(tracked3):
     """A thigh twisted half round about its bone (invisible under a robe) carries the knee's
     hinge with it: a positive flexion then puts the knee behind the hip-ankle line.

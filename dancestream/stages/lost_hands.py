@@ -12,6 +12,7 @@ it and keeps the result only when the arm still explains enough of the hull.
 from __future__ import annotations
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from dancestream.model import kinematics as kin
 from dancestream.model.body import ANCHOR_PART, BodyModel
@@ -21,14 +22,26 @@ from dancestream.stages import skin as sk
 
 def far_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: np.ndarray, surface: np.ndarray, rgb: np.ndarray, grid,
               idx: np.ndarray, skin_model: "sk.SkinModel", sigma_size: float = 0.4, sigma_colour: float = 20.0,
-              max_cost: float = 2.5, face_gap: float = 0.12, prior: float | None = None) -> np.ndarray:
+              max_cost: float = 2.5, face_gap: float = 0.12, prior: float | None = None, cross: bool = False,
+              elbow_reach: float = np.inf) -> np.ndarray:
     """Hands ``(A, 3)`` (NaN rows elsewhere) found for the hand rows of ``anchors`` that are NaN:
     the skin region (``skin_model``, searched within the arm's reach of each such shoulder of the
     frames ``(W, o)``) allowed at the arm's end, more than ``face_gap`` m from the face anchor
     and from the other hand, with the smallest cost ``(log(size / size0) / sigma_size)^2 +
     (|colour - colour0| / sigma_colour)^2`` under ``max_cost`` (frame-0 size and colour). The
     skin test assumes the skin share ``prior`` (default the model's own, lower than near a
-    predicted anchor: the search covers the arm's whole reach, sleeves included)."""
+    predicted anchor: the search covers the arm's whole reach, sleeves included).
+
+    ``cross``: a region is taken for a lost hand only when it is not better explained by the
+    other arm: it must lie nearer the lost hand's predicted position (frames ``(W, o)``) than the
+    other hand's predicted position and than the other hand's anchor (when seen), and two lost
+    hands take their regions jointly (the assignment of least total cost,
+    :func:`other_hand_free`). Without it each lost hand takes its cheapest region in turn, and a
+    looser search (a higher ``prior``, where the arms cross) took the other hand for a lost one.
+    ``elbow_reach``: a region is taken only within the forearm and frame-0 hand's length plus
+    ``elbow_reach`` m of the lost arm's predicted elbow (k54 f173, f182: skin-like cloth 19 and 46 cm
+    beyond it, 38 and 65 cm from the true wrist, re-seeded the arms onto it; k46's hands taken
+    back lay within 3 cm)."""
     out = np.full_like(np.asarray(anchors, dtype=np.float64), np.nan)
     lost = [k for k in hc.HAND_ROWS if not np.all(np.isfinite(anchors[k])) and model.skin_size[ANCHOR_PART[k]] > 0]
     if not lost:
@@ -48,13 +61,47 @@ def far_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: np.ndarra
     clear = np.ones(len(reg.size), dtype=bool)
     for p in others:
         clear &= np.linalg.norm(reg.centroid - p, axis=1) > face_gap
+    costs = np.stack([(np.log(reg.size / model.skin_size[int(ANCHOR_PART[k])]) / sigma_size) ** 2
+                      + (np.linalg.norm(reg.colour - model.skin_colour[int(ANCHOR_PART[k])], axis=1) / sigma_colour) ** 2 for k in lost])
+    ok = np.stack([allowed[k] & clear for k in lost]) & (costs < max_cost)
+    if np.isfinite(elbow_reach):
+        for j, k in enumerate(lost):
+            i = int(ANCHOR_PART[k])
+            s = model.skin_offset[i]
+            d0 = float(np.linalg.norm(s - [model.bone_length[i], 0.0, 0.0])) if np.all(np.isfinite(s)) else 0.0
+            ok[j] &= np.linalg.norm(reg.centroid - o[i], axis=1) <= model.bone_length[i] + d0 + elbow_reach
+    if cross:
+        ok &= other_hand_free(model, W, o, anchors, reg.centroid, lost)
+        rows, cols = linear_sum_assignment(np.where(ok, costs, max_cost + 1e6))
+        for j, r in zip(rows, cols):
+            if ok[j, r]:
+                out[lost[j]] = reg.centroid[r]
+        return out
     taken: set[int] = set()
-    for k in lost:
-        i = int(ANCHOR_PART[k])
-        cost = (np.log(reg.size / model.skin_size[i]) / sigma_size) ** 2 + (np.linalg.norm(reg.colour - model.skin_colour[i], axis=1) / sigma_colour) ** 2
-        ok = allowed[k] & clear & (cost < max_cost) & np.array([r not in taken for r in range(len(reg.size))])
-        if ok.any():
-            r = int(np.flatnonzero(ok)[np.argmin(cost[ok])])
+    for j, k in enumerate(lost):
+        okj = ok[j] & np.array([r not in taken for r in range(len(reg.size))])
+        if okj.any():
+            r = int(np.flatnonzero(okj)[np.argmin(costs[j][okj])])
             out[k] = reg.centroid[r]
             taken.add(r)
+    return out
+
+
+def other_hand_free(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: np.ndarray, centroids: np.ndarray,
+                    lost: list[int]) -> np.ndarray:
+    """Which regions (centroids ``(R, 3)``) each lost hand row of ``lost`` may take ``(len(lost), R)``:
+    those nearer its own predicted hand (the frames ``(W, o)`` with the frame-0 hand offset) than
+    the other hand's predicted hand and than the other hand's anchor (rows of ``anchors``, when
+    seen). Where the arms cross, a region better explained by the other arm is not the lost hand."""
+    c = np.asarray(centroids, dtype=np.float64).reshape(-1, 3)
+    pred = {k: o[int(ANCHOR_PART[k])] + W[int(ANCHOR_PART[k])] @ np.nan_to_num(model.skin_offset[int(ANCHOR_PART[k])]) for k in hc.HAND_ROWS}
+    out = np.ones((len(lost), len(c)), dtype=bool)
+    for j, k in enumerate(lost):
+        own = np.linalg.norm(c - pred[k], axis=1)
+        for q in hc.HAND_ROWS:
+            if q == k:
+                continue
+            out[j] &= own < np.linalg.norm(c - pred[q], axis=1)
+            if np.all(np.isfinite(anchors[q])):
+                out[j] &= own < np.linalg.norm(c - anchors[q], axis=1)
     return out

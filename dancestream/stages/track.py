@@ -98,6 +98,12 @@ FACE_REACH = 0.7
 #: new_share; 0: off). Off: at 1.0 p57 f65-80 is fixed, but the arms held differently later then
 #: stick in three other folded-arm runs (failures 27 (16) -> 40 (19)); p47 17 (9) -> 14 (7).
 PLAIN_NEW = 0.0
+#: Loose clothes: (skin share, max cost) of the hands searched within the arm's reach (``far_hands``; share 0: the skin model's own).
+FAR_HANDS = (0.5, 0.5)
+#: Loose clothes: the far-hands search guarded against the other arm's hand (``far_cross``).
+FAR_CROSS = True
+#: Loose clothes: a far hand lies within the forearm and hand's length plus this (m) of its predicted elbow (``far_elbow``; inf: off).
+FAR_ELBOW = 0.10
 
 @dataclass
 class TrackerStatic:
@@ -150,6 +156,9 @@ class TrackerStatic:
     feet_lateral: float = 0.05  # loose clothes: the two feet seen are matched to the shins by their order along the hip line when this far apart along it (m; 0: by distance)
     loose_label_core: float = 1.0  # loose clothes: final labels' containment from the cores with radii x this (0: the frame-0 labelling sections)
     face_reseed: float = 0.8  # loose clothes: re-seed the body from the face at the hull's top when the pose's face is elsewhere, kept at this share of the pose's score (0: off)
+    far_hands: tuple = FAR_HANDS  # loose clothes, with loose_hands: (skin share, max cost) of lost_hands.far_hands (share 0: the skin model's own)
+    far_cross: bool = FAR_CROSS  # loose clothes, with loose_hands: lost_hands.far_hands' cross guard (a region better explained by the other arm is not taken)
+    far_elbow: float = FAR_ELBOW  # loose clothes, with loose_hands: lost_hands.far_hands' elbow_reach (m; inf: off)
     knee_fold: float = 0.02  # loose clothes: a knee this far (m) behind its hip-ankle line is turned to the front of it (knee_side); negative: off
     held_yaw: tuple = HELD_YAW  # plain clothes: (share, weight, drop): arms held in (both predicted wrists within share of the arm's length of the neck), the shoulder and hip lines follow the hull's slices (torso_yaw; fit.yaw_weight = weight, the shoulder slice drop m below the shoulders); (): off
 
@@ -444,6 +453,19 @@ class EllipsoidTracker(FoldStage):
         the loose-limb re-seeds (not to the fit): once a forearm has sunk into its sleeve bag its
         hand lies beyond the gate and the hand check, and was never taken again (default True;
         seed 42, frames 165-240: 6.7 -> 4.3 cm).
+    far_hands, far_cross, far_elbow : tuple, bool, float
+        That search's (skin share, max cost) (default (0.5, 0.5); share 0: the skin model's
+        own, 0.1): at the model's share a hand plainly seen makes no region (k46 f164-289 the
+        left hand 6-10 cm from its wrist, of the frame-0 hand's size and colour, and the arm
+        20-40 cm off). So loose a search takes other skin-like regions too, so it is guarded:
+        ``far_cross`` (default True) takes no region nearer the other hand's predicted position
+        or anchor than the lost hand's own, and gives two lost hands their regions jointly;
+        ``far_elbow`` (default 0.10 m; inf: off) takes none beyond the forearm and hand's length
+        plus this of the predicted elbow (k54 f173, f182: cloth 19 and 46 cm beyond it re-seeded
+        the arms onto it). 300-frame kimono takes (c9 stores, colour 2), MPJPE (failure frames,
+        longest run) main (0.0, 2.5) -> (0.5, 0.5) with both guards: k46 5.23 (221, 117) ->
+        4.42 (153, 75), k50 5.03 (240, 219) -> 4.52 (212, 135), k54 5.38 (221, 167) -> 4.69
+        (220, 143) cm; without ``far_elbow`` k54 got worse (6.40 (262, 170)), k46 and k50 alike.
     loose_arm_outside, loose_bent : bool
         In loose clothes ``loose_arm_outside`` False: an arm is not re-seeded for lying partly
         outside the hull alone, only for its hand seen away from the wrist (the points nobody
@@ -554,6 +576,8 @@ class EllipsoidTracker(FoldStage):
             loose_label_core=float(g("loose_label_core", 1.0)), feet_lateral=float(g("feet_lateral", 0.05)),
             loose_hands=bool(g("loose_hands", True)), knee_fold=float(g("knee_fold", 0.02)),
             held_yaw=tuple(float(v) for v in g("held_yaw", HELD_YAW)),
+            far_hands=tuple(float(v) for v in g("far_hands", FAR_HANDS)), far_cross=bool(g("far_cross", FAR_CROSS)),
+            far_elbow=float(g("far_elbow", FAR_ELBOW)),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -762,7 +786,9 @@ class EllipsoidTracker(FoldStage):
         limb_anchors = anchors
         if loose and static.loose_hands and skm is not None:  # hands lost to a sunk forearm, searched within reach
             Wl, ol = m.frames(ang, root)
-            in_reach = lh.far_hands(m, Wl, ol, anchors, inputs["colour/surface"], inputs["colour/rgb"], grid, idx, skm)
+            in_reach = lh.far_hands(m, Wl, ol, anchors, inputs["colour/surface"], inputs["colour/rgb"], grid, idx, skm,
+                                    max_cost=static.far_hands[1], prior=static.far_hands[0] if static.far_hands[0] > 0 else None,
+                                    cross=static.far_cross, elbow_reach=static.far_elbow)
             if np.isfinite(in_reach).all(axis=1).any():
                 limb_anchors = np.where(np.isfinite(in_reach), in_reach, anchors)
         ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, limb_anchors, static.fit, **kw,
