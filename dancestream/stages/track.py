@@ -99,11 +99,11 @@ FACE_REACH = 0.7
 #: stick in three other folded-arm runs (failures 27 (16) -> 40 (19)); p47 17 (9) -> 14 (7).
 PLAIN_NEW = 0.0
 #: Loose clothes: (skin share, max cost) of the hands searched within the arm's reach (``far_hands``; share 0: the skin model's own).
-FAR_HANDS = (0.5, 0.5)
-#: Loose clothes: the far-hands search guarded against the other arm's hand (``far_cross``).
-FAR_CROSS = True
+FAR_HANDS = (0.0, 2.5)
+#: Loose clothes: the far-hands search guarded against the other arm's hand (``far_cross``; off: see the class docstring).
+FAR_CROSS = False
 #: Loose clothes: a far hand lies within the forearm and hand's length plus this (m) of its predicted elbow (``far_elbow``; inf: off).
-FAR_ELBOW = 0.10
+FAR_ELBOW = float("inf")
 
 @dataclass
 class TrackerStatic:
@@ -454,18 +454,20 @@ class EllipsoidTracker(FoldStage):
         hand lies beyond the gate and the hand check, and was never taken again (default True;
         seed 42, frames 165-240: 6.7 -> 4.3 cm).
     far_hands, far_cross, far_elbow : tuple, bool, float
-        That search's (skin share, max cost) (default (0.5, 0.5); share 0: the skin model's
-        own, 0.1): at the model's share a hand plainly seen makes no region (k46 f164-289 the
-        left hand 6-10 cm from its wrist, of the frame-0 hand's size and colour, and the arm
-        20-40 cm off). So loose a search takes other skin-like regions too, so it is guarded:
-        ``far_cross`` (default True) takes no region nearer the other hand's predicted position
-        or anchor than the lost hand's own, and gives two lost hands their regions jointly;
-        ``far_elbow`` (default 0.10 m; inf: off) takes none beyond the forearm and hand's length
-        plus this of the predicted elbow (k54 f173, f182: cloth 19 and 46 cm beyond it re-seeded
-        the arms onto it). 300-frame kimono takes (c9 stores, colour 2), MPJPE (failure frames,
-        longest run) main (0.0, 2.5) -> (0.5, 0.5) with both guards: k46 5.23 (221, 117) ->
-        4.42 (153, 75), k50 5.03 (240, 219) -> 4.52 (212, 135), k54 5.38 (221, 167) -> 4.69
-        (220, 143) cm; without ``far_elbow`` k54 got worse (6.40 (262, 170)), k46 and k50 alike.
+        That search's (skin share, max cost) (default (0.0, 2.5); share 0: the skin model's
+        own, 0.1) and its guards (default off). At the model's share a hand plainly seen makes
+        no region (k46 f164-289 the left hand 6-10 cm from its wrist, of the frame-0 hand's size
+        and colour, the arm 20-40 cm off); (0.5, 0.5) takes it, and other skin-like regions too,
+        hence the guards: ``far_cross`` True takes no region nearer the other hand's predicted
+        position or anchor than the lost hand's own, and gives two lost hands their regions
+        jointly; ``far_elbow`` (m) takes none beyond the forearm and hand's length plus this of
+        the predicted elbow (k54 f173, f182: cloth 19 and 46 cm beyond it re-seeded the arms onto
+        it). Off: with (0.5, 0.5), True, 0.10 the 300-frame kimono takes (c9 stores, colour 2),
+        MPJPE (failure frames, longest run) main -> guarded: k46 5.23 (221, 117) -> 4.42 (153, 75),
+        k50 5.03 (240, 219) -> 4.52 (212, 135), k54 5.38 (221, 167) -> 4.69 (220, 143), but k42
+        5.42 (220, 107) -> 9.75 (248, 142) cm (f164, f166: cloth 22 and 33 cm from the true left
+        wrist, within 1 and 8 cm of the elbow's reach, re-seeded the arm; both arms lost from
+        f158); without ``far_elbow`` k54 got worse too (6.40 (262, 170)).
     loose_arm_outside, loose_bent : bool
         In loose clothes ``loose_arm_outside`` False: an arm is not re-seeded for lying partly
         outside the hull alone, only for its hand seen away from the wrist (the points nobody
