@@ -467,7 +467,8 @@ class EllipsoidTracker(FoldStage):
         k50 5.03 (240, 219) -> 4.52 (212, 135), k54 5.38 (221, 167) -> 4.69 (220, 143), but k42
         5.42 (220, 107) -> 9.75 (248, 142) cm (f164, f166: cloth 22 and 33 cm from the true left
         wrist, within 1 and 8 cm of the elbow's reach, re-seeded the arm; both arms lost from
-        f158); without ``far_elbow`` k54 got worse too (6.40 (262, 170)).
+        f158); without ``far_elbow`` k54 got worse too (6.40 (262, 170)). With ``far_elbow``
+        0.05: k42 5.13 (202, 82), k46 4.42 (153, 75), k54 4.69 (220, 143) cm (k50, k52 not run).
     loose_arm_outside, loose_bent : bool
         In loose clothes ``loose_arm_outside`` False: an arm is not re-seeded for lying partly
         outside the hull alone, only for its hand seen away from the wrist (the points nobody
