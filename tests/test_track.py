@@ -925,6 +925,50 @@ def test_a_lost_hand_does_not_take_the_other_arms_hand(phantom_take):
     assert np.isnan(lh.far_hands(m, W3, o3, one, surf, fr["colour/rgb"], g, idx, skm, cross=True, **kw)[1]).all()
 
 
+def test_strict_far_hands_first_keep_a_hand_the_guarded_search_rejects(phantom_take):
+    """Hands held together, the lost right hand's prediction further off than the seen left
+    hand: the guarded (cross) search rejects the true right hand as nearer the left one (k58
+    f30); searched strictly first (unguarded) and loosely only for what that leaves lost, it is
+    taken, and a hand the strict search misses is still found by the loose one."""
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import labelling as lb
+    from dancestream.stages import lost_hands as lh
+    from dancestream.stages.fitting import apply_update
+    from dancestream.stages.skin import NEAR_PRIOR, SkinModel
+
+    g, mot, frames, _ = phantom_take
+    st = EllipsoidTracker(skin_model=True)
+    _, model, outs = drive(st, _context(g, mot[0], N_FRAMES), frames[:4])
+    m, skm = BodyModel.from_store(model), SkinModel.from_array(model["model/skin_model"])
+    last, fr = outs[-1], frames[3]
+    idx = lb.occupied_voxels(fr["hull/occupancy"])
+    seen = last["pose/skin_position"]
+    ang, root = last["pose/joint_angle"], last["pose/joint_position"][0]
+    W, o = m.frames(ang, root)
+    delta = np.zeros((11, 3))
+    delta[2] = W[1][:, 2] * np.deg2rad(70.0)  # the right arm turned down: its predicted hand far off
+    a2, r2 = apply_update(ang, root, W, np.zeros(3), delta)
+    W2, o2 = m.frames(a2, r2)
+    pred = o2[3] + W2[3] @ m.skin_offset[3]
+    # the left hand seen 0.15 m from the right one (held together; outside the 0.12 m gap)
+    toward = (pred - seen[1]) / np.linalg.norm(pred - seen[1])
+    side = np.cross(toward, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    lost = seen.copy()
+    lost[1] = np.nan
+    lost[2] = seen[1] + 0.15 * side
+    assert np.linalg.norm(seen[1] - pred) > np.linalg.norm(seen[1] - lost[2])
+    args = (m, W2, o2, lost, fr["colour/surface"], fr["colour/rgb"], g, idx, skm)
+    kw = dict(prior=NEAR_PRIOR, max_cost=50.0)
+    assert np.linalg.norm(lh.far_hands(*args, **kw)[1] - seen[1]) < 0.03  # unguarded: taken
+    assert np.isnan(lh.far_hands(*args, cross=True, **kw)[1]).all()  # the cross guard rejects it
+    both = lh.strict_then_loose(*args, strict=kw, cross=True, **kw)
+    assert np.linalg.norm(both[1] - seen[1]) < 0.03
+    # the strict search misses it (max cost 0): the loose one finds it (unguarded), or, guarded, not
+    assert np.linalg.norm(lh.strict_then_loose(*args, strict=dict(prior=NEAR_PRIOR, max_cost=0.0), **kw)[1] - seen[1]) < 0.03
+    assert np.isnan(lh.strict_then_loose(*args, strict=dict(prior=NEAR_PRIOR, max_cost=0.0), cross=True, **kw)[1]).all()
+
+
 def test_knee_folded_backwards_under_a_robe_is_turned_to_the_front(tracked3):
     """A thigh twisted half round about its bone (invisible under a robe) carries the knee's
     hinge with it: a positive flexion then puts the knee behind the hip-ankle line.

@@ -87,6 +87,29 @@ def far_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: np.ndarra
     return out
 
 
+def strict_then_loose(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: np.ndarray, surface: np.ndarray, rgb: np.ndarray,
+                      grid, idx: np.ndarray, skin_model: "sk.SkinModel", strict: dict | None = None, **loose) -> np.ndarray:
+    """Hands ``(A, 3)`` found for the lost hand rows of ``anchors`` by :func:`far_hands` with the
+    keywords ``strict`` (default none: its defaults, the model's skin share, max cost 2.5,
+    unguarded) first, then with the keywords ``loose`` (a higher skin share, guarded) for the
+    hands that one leaves lost, the first search's hands counting as seen (other hands) for the
+    second.
+
+    At the model's skin share a region is a hand's bare skin alone; at a higher share it grows
+    into the skin-like cloth around it (k58 f155: the left hand's region 344 -> 718 voxels, cost
+    0.65 -> 6.7), and the cross guard, wanted where that looser search reaches the other arm,
+    rejects a true hand whenever its own arm's prediction is further off than the other hand
+    (k58 f30: hands held together, the right hand 11 cm from its wrist rejected for lying nearer
+    the seen left hand; f155: both hands lost, both predictions 15-20 cm off, each true hand
+    nearer the other's). So the looser search only adds hands the strict one does not find."""
+    strict = far_hands(model, W, o, anchors, surface, rgb, grid, idx, skin_model, **(strict or {}))
+    seen = np.where(np.isfinite(strict), strict, anchors)
+    if not any(not np.all(np.isfinite(seen[k])) for k in hc.HAND_ROWS):
+        return strict
+    more = far_hands(model, W, o, seen, surface, rgb, grid, idx, skin_model, **loose)
+    return np.where(np.isfinite(strict), strict, more)
+
+
 def other_hand_free(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: np.ndarray, centroids: np.ndarray,
                     lost: list[int]) -> np.ndarray:
     """Which regions (centroids ``(R, 3)``) each lost hand row of ``lost`` may take ``(len(lost), R)``:
