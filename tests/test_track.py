@@ -967,6 +967,15 @@ def test_strict_far_hands_first_keep_a_hand_the_guarded_search_rejects(phantom_t
     # the strict search misses it (max cost 0): the loose one finds it (unguarded), or, guarded, not
     assert np.linalg.norm(lh.strict_then_loose(*args, strict=dict(prior=NEAR_PRIOR, max_cost=0.0), **kw)[1] - seen[1]) < 0.03
     assert np.isnan(lh.strict_then_loose(*args, strict=dict(prior=NEAR_PRIOR, max_cost=0.0), cross=True, **kw)[1]).all()
+    # a seen other hand's region is kept off by the gap already: with cross_seen False the cross
+    # guard tests only the other hands that are lost too, and the right hand is taken (k60 f160)
+    assert np.linalg.norm(lh.far_hands(*args, cross=True, cross_seen=False, **kw)[1] - seen[1]) < 0.03
+    # ... but a lost other hand is still tested: nearer the left arm's prediction, not taken
+    both_lost = lost.copy()
+    both_lost[2] = np.nan
+    o4 = o2.copy()
+    o4[4:6] += seen[1] + 0.05 * side - (o2[5] + W2[5] @ m.skin_offset[5])  # the left arm predicted 5 cm from the right hand
+    assert np.isnan(lh.far_hands(m, W2, o4, both_lost, fr["colour/surface"], fr["colour/rgb"], g, idx, skm, cross=True, cross_seen=False, **kw)[1]).all()
 
 
 def test_knee_folded_backwards_under_a_robe_is_turned_to_the_front(tracked3):

@@ -23,7 +23,7 @@ from dancestream.stages import skin as sk
 def far_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: np.ndarray, surface: np.ndarray, rgb: np.ndarray, grid,
               idx: np.ndarray, skin_model: "sk.SkinModel", sigma_size: float = 0.4, sigma_colour: float = 20.0,
               max_cost: float = 2.5, face_gap: float = 0.12, prior: float | None = None, cross: bool = False,
-              elbow_reach: float = np.inf) -> np.ndarray:
+              elbow_reach: float = np.inf, cross_seen: bool = True) -> np.ndarray:
     """Hands ``(A, 3)`` (NaN rows elsewhere) found for the hand rows of ``anchors`` that are NaN:
     the skin region (``skin_model``, searched within the arm's reach of each such shoulder of the
     frames ``(W, o)``) allowed at the arm's end, more than ``face_gap`` m from the face anchor
@@ -38,6 +38,10 @@ def far_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: np.ndarra
     hands take their regions jointly (the assignment of least total cost,
     :func:`other_hand_free`). Without it each lost hand takes its cheapest region in turn, and a
     looser search (a higher ``prior``, where the arms cross) took the other hand for a lost one.
+    ``cross_seen`` False: the cross guard tests only the other hands that are lost too (a seen
+    hand's region is kept off by ``face_gap`` already; a lost arm's prediction may lie further
+    from its own hand than the other hand does: k60 f160, the left hand 8 cm from its true
+    wrist, 39 cm from the predicted one, rejected for lying nearer the seen right hand).
     ``elbow_reach``: a region is taken only within the forearm and frame-0 hand's length plus
     ``elbow_reach`` m of the lost arm's predicted elbow (k54 f173, f182: skin-like cloth 19 and 46 cm
     beyond it, 38 and 65 cm from the true wrist, re-seeded the arms onto it; k46's hands taken
@@ -71,7 +75,7 @@ def far_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: np.ndarra
             d0 = float(np.linalg.norm(s - [model.bone_length[i], 0.0, 0.0])) if np.all(np.isfinite(s)) else 0.0
             ok[j] &= np.linalg.norm(reg.centroid - o[i], axis=1) <= model.bone_length[i] + d0 + elbow_reach
     if cross:
-        ok &= other_hand_free(model, W, o, anchors, reg.centroid, lost)
+        ok &= other_hand_free(model, W, o, anchors, reg.centroid, lost, seen=cross_seen)
         rows, cols = linear_sum_assignment(np.where(ok, costs, max_cost + 1e6))
         for j, r in zip(rows, cols):
             if ok[j, r]:
@@ -111,18 +115,19 @@ def strict_then_loose(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: n
 
 
 def other_hand_free(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: np.ndarray, centroids: np.ndarray,
-                    lost: list[int]) -> np.ndarray:
+                    lost: list[int], seen: bool = True) -> np.ndarray:
     """Which regions (centroids ``(R, 3)``) each lost hand row of ``lost`` may take ``(len(lost), R)``:
     those nearer its own predicted hand (the frames ``(W, o)`` with the frame-0 hand offset) than
     the other hand's predicted hand and than the other hand's anchor (rows of ``anchors``, when
-    seen). Where the arms cross, a region better explained by the other arm is not the lost hand."""
+    seen; with ``seen`` False a seen other hand is not tested at all). Where the arms cross, a
+    region better explained by the other arm is not the lost hand."""
     c = np.asarray(centroids, dtype=np.float64).reshape(-1, 3)
     pred = {k: o[int(ANCHOR_PART[k])] + W[int(ANCHOR_PART[k])] @ np.nan_to_num(model.skin_offset[int(ANCHOR_PART[k])]) for k in hc.HAND_ROWS}
     out = np.ones((len(lost), len(c)), dtype=bool)
     for j, k in enumerate(lost):
         own = np.linalg.norm(c - pred[k], axis=1)
         for q in hc.HAND_ROWS:
-            if q == k:
+            if q == k or (not seen and np.all(np.isfinite(anchors[q]))):
                 continue
             out[j] &= own < np.linalg.norm(c - pred[q], axis=1)
             if np.all(np.isfinite(anchors[q])):

@@ -104,6 +104,8 @@ FAR_HANDS = (0.0, 2.5)
 FAR_CROSS = False
 #: Loose clothes: a far hand lies within the forearm and hand's length plus this (m) of its predicted elbow (``far_elbow``; inf: off).
 FAR_ELBOW = float("inf")
+#: Loose clothes: the far-hands cross guard tests a seen other hand too (``far_cross_seen``).
+FAR_CROSS_SEEN = True
 #: Loose clothes: the strict far-hands search (the model's skin share, cost 2.5) first, the ``far_hands`` one for the hands it leaves lost (``far_strict``).
 FAR_STRICT = False
 
@@ -161,6 +163,7 @@ class TrackerStatic:
     far_hands: tuple = FAR_HANDS  # loose clothes, with loose_hands: (skin share, max cost) of lost_hands.far_hands (share 0: the skin model's own)
     far_cross: bool = FAR_CROSS  # loose clothes, with loose_hands: lost_hands.far_hands' cross guard (a region better explained by the other arm is not taken)
     far_elbow: float = FAR_ELBOW  # loose clothes, with loose_hands: lost_hands.far_hands' elbow_reach (m; inf: off)
+    far_cross_seen: bool = FAR_CROSS_SEEN  # loose clothes, with far_cross: the cross guard also tests the other hand when it is seen (lost_hands.far_hands' cross_seen)
     far_strict: bool = FAR_STRICT  # loose clothes, with loose_hands: main's far-hands search first, the far_hands one only for the hands it leaves lost (lost_hands.strict_then_loose)
     knee_fold: float = 0.02  # loose clothes: a knee this far (m) behind its hip-ankle line is turned to the front of it (knee_side); negative: off
     held_yaw: tuple = HELD_YAW  # plain clothes: (share, weight, drop): arms held in (both predicted wrists within share of the arm's length of the neck), the shoulder and hip lines follow the hull's slices (torso_yaw; fit.yaw_weight = weight, the shoulder slice drop m below the shoulders); (): off
@@ -584,6 +587,7 @@ class EllipsoidTracker(FoldStage):
             held_yaw=tuple(float(v) for v in g("held_yaw", HELD_YAW)),
             far_hands=tuple(float(v) for v in g("far_hands", FAR_HANDS)), far_cross=bool(g("far_cross", FAR_CROSS)),
             far_elbow=float(g("far_elbow", FAR_ELBOW)), far_strict=bool(g("far_strict", FAR_STRICT)),
+            far_cross_seen=bool(g("far_cross_seen", FAR_CROSS_SEEN)),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -795,7 +799,7 @@ class EllipsoidTracker(FoldStage):
             search = lh.strict_then_loose if static.far_strict else lh.far_hands
             in_reach = search(m, Wl, ol, anchors, inputs["colour/surface"], inputs["colour/rgb"], grid, idx, skm,
                               max_cost=static.far_hands[1], prior=static.far_hands[0] if static.far_hands[0] > 0 else None,
-                              cross=static.far_cross, elbow_reach=static.far_elbow)
+                              cross=static.far_cross, elbow_reach=static.far_elbow, cross_seen=static.far_cross_seen)
             if np.isfinite(in_reach).all(axis=1).any():
                 limb_anchors = np.where(np.isfinite(in_reach), in_reach, anchors)
         ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, limb_anchors, static.fit, **kw,
