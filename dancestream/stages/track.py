@@ -475,6 +475,24 @@ class EllipsoidTracker(FoldStage):
         wrist, within 1 and 8 cm of the elbow's reach, re-seeded the arm; both arms lost from
         f158); without ``far_elbow`` k54 got worse too (6.40 (262, 170)). With ``far_elbow``
         0.05: k42 5.13 (202, 82), k46 4.42 (153, 75), k54 4.69 (220, 143) cm (k50, k52 not run).
+    far_strict, far_cross_seen : bool
+        With ``far_strict`` the far-hands search runs at the model's skin share, max cost 2.5,
+        unguarded (main's) first, and the ``far_hands`` one only for the hands that leaves lost
+        (:func:`~dancestream.stages.lost_hands.strict_then_loose`); ``far_cross_seen`` False: the
+        cross guard tests only other hands lost too (a seen hand's region is kept off by the gap).
+        With (0.5, 0.5), ``far_cross``, ``far_elbow`` 0.05 alone k58 got worse, 4.59 (195, 122) ->
+        5.76 (248, 224) cm: it missed hands main's search took (f30, hands held together: the
+        true right hand rejected by the cross guard as nearer the seen left one; f32-33, f155,
+        f164: at share 0.5 the hand regions grow into the cloth, costs over 0.5; f155 both hands
+        lost, each true hand nearer the other's prediction), so the arms were not re-seeded. Both
+        on with those, 300-frame kimono takes (c10 stores), MPJPE (failure frames, longest run)
+        main -> both: k46 5.58 (217, 117) -> 4.39 (146, 75), k52 5.27 (201, 85) -> 5.21 (196,
+        85), k60 5.02 (250, 232) -> 3.97 (148, 92) cm; k42 5.67 (235, 124), k54 4.80 (203, 129),
+        k58 4.59 (195, 122) bit-identical (22 arrays each). ``far_strict`` alone: k58, k54 as
+        main, k60 4.14 (160, 117) (f160-183 the left hand, 8 cm from its true wrist and 39 from
+        the predicted one, rejected for lying nearer the seen right hand; ``far_cross_seen``
+        False takes it at f160). Off by default (all four defaults: main's search): better on
+        three of the six takes, the same on the others; plain p41 bit-identical with them on.
     loose_arm_outside, loose_bent : bool
         In loose clothes ``loose_arm_outside`` False: an arm is not re-seeded for lying partly
         outside the hull alone, only for its hand seen away from the wrist (the points nobody
