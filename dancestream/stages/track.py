@@ -99,15 +99,15 @@ FACE_REACH = 0.7
 #: stick in three other folded-arm runs (failures 27 (16) -> 40 (19)); p47 17 (9) -> 14 (7).
 PLAIN_NEW = 0.0
 #: Loose clothes: (skin share, max cost) of the hands searched within the arm's reach (``far_hands``; share 0: the skin model's own).
-FAR_HANDS = (0.0, 2.5)
+FAR_HANDS = (0.5, 0.5)
 #: Loose clothes: the far-hands search guarded against the other arm's hand (``far_cross``; off: see the class docstring).
-FAR_CROSS = False
+FAR_CROSS = True
 #: Loose clothes: a far hand lies within the forearm and hand's length plus this (m) of its predicted elbow (``far_elbow``; inf: off).
-FAR_ELBOW = float("inf")
+FAR_ELBOW = 0.05
 #: Loose clothes: the far-hands cross guard tests a seen other hand too (``far_cross_seen``).
-FAR_CROSS_SEEN = True
+FAR_CROSS_SEEN = False
 #: Loose clothes: the strict far-hands search (the model's skin share, cost 2.5) first, the ``far_hands`` one for the hands it leaves lost (``far_strict``).
-FAR_STRICT = False
+FAR_STRICT = True
 
 @dataclass
 class TrackerStatic:
