@@ -726,6 +726,92 @@ def test_a_hand_seen_far_from_a_lost_arm_reseeds_it(phantom_take, tracked3, coar
     assert np.linalg.norm(kin.joints_from_frames(W3, o3, m.bone_length) - mot[3], axis=1).max() < 0.06
 
 
+def test_two_lost_hands_take_the_regions_nearest_their_own_arms(coarse3):
+    """Both hands lost together (held in front of the chest, close to each other): two regions of
+    a hand's colour, each where the prediction puts one hand, but each of the other hand's
+    frame-0 size and colour. By size and colour alone each hand takes the other's region (p41
+    f159-161); with the distance from the predicted hand (dist_scale) each takes its own."""
+    from dancestream.model.body import ANCHOR_PART
+    from dancestream.stages import hand_check as hc
+    from dancestream.stages import reseed as rs
+    from dancestream.stages.track import anchor_positions
+
+    m, _, _ = coarse3
+    ang, root = m.rest_angle.copy(), np.zeros(3)
+    W, o = m.frames(ang, root)
+    front = o[1] + 0.25 * W[1][:, 0]  # down the chest from the neck
+    fwd = np.cross(W[1][:, 0], o[4] - o[2])
+    fwd /= np.linalg.norm(fwd)
+    side = (o[2] - o[4]) / np.linalg.norm(o[2] - o[4])
+    for (a, c), s in (((2, 3), 1.0), ((4, 5), -1.0)):  # each hand 9 cm to its own side, in front
+        target = front + 0.2 * fwd + s * 0.09 * side
+        ang = rs.bent_towards(m, ang, root, a, c, target, hc.hand_distance(m, c))
+    W, o = m.frames(ang, root)
+    hands = anchor_positions(m, W, o)[1:]
+    assert 0.08 < np.linalg.norm(hands[0] - hands[1]) < 0.3
+    size0 = np.array([m.skin_size[i] for i in ANCHOR_PART], dtype=np.float64)
+    size0[1:] = [200.0, 120.0]
+    colour0 = np.array([[170.0, 140.0, 120.0], [180.0, 150.0, 130.0], [170.0, 140.0, 122.0]])
+    # region 0 near the right hand looks like the left one, region 1 near the left like the right
+    cents = hands + [0.0, 0.0, 0.01]
+    sizes = size0[[2, 1]]
+    cols = colour0[[2, 1]]
+    pick = np.array([-1, -1, -1])
+    swapped = hc.lost_hands(m, W, o, cents, sizes, cols, pick, size0, colour0, 3.0, 35.0)
+    assert swapped[1:].tolist() == [1, 0]
+    own = hc.lost_hands(m, W, o, cents, sizes, cols, pick, size0, colour0, 3.0, 35.0, dist_scale=0.2)
+    assert own[1:].tolist() == [0, 1]
+
+
+def test_lost_hands_may_shrink_but_not_grow(coarse3):
+    """A hand pressed on the body shows fewer surface voxels (p61: 40-95 of 318): with ``shrink``
+    6 a region five times smaller than the frame-0 hand is a lost hand, one five times larger
+    is not (``size_ratio`` 3 still bounds growth); without ``shrink`` neither."""
+    from dancestream.model.body import ANCHOR_PART
+    from dancestream.stages import hand_check as hc
+    from dancestream.stages.track import anchor_positions
+
+    m, _, _ = coarse3
+    W, o = m.frames(m.rest_angle, np.zeros(3))
+    hand = anchor_positions(m, W, o)[2]
+    size0 = np.array([400.0, 200.0, 200.0])
+    colour0 = np.array([[170.0, 140.0, 120.0]] * 3)
+    pick = np.array([-1, -1, -1])
+    cents = (hand + [0.0, 0.0, 0.02])[None]
+    for size, shrink, want in ((40.0, 6.0, 0), (40.0, 0.0, -1), (1000.0, 6.0, -1), (100.0, 0.0, 0)):
+        got = hc.lost_hands(m, W, o, cents, np.array([size]), colour0[:1], pick, size0, colour0, 3.0, 35.0, shrink=shrink)
+        assert got[2] == want, (size, shrink, got)
+    assert ANCHOR_PART[2] == 5
+
+
+def test_hands_are_alike_in_size():
+    """A hand seen only in part at frame 0 (p59: 31 voxels, the other 181) is sized as the larger
+    one; the face and a hand not seen at frame 0 (0) keep theirs; with it a whole left hand (300
+    voxels) is a lost hand's size, without it not."""
+    from dancestream.stages import hand_check as hc
+
+    assert hc.alike_hands(np.array([269.0, 181.0, 31.0])).tolist() == [269.0, 181.0, 181.0]
+    assert hc.alike_hands(np.array([269.0, 0.0, 31.0])).tolist() == [269.0, 0.0, 31.0]
+    size0 = np.array([269.0, 181.0, 31.0])
+    ratio = 3.0
+    assert not abs(np.log(300.0 / size0[2])) <= np.log(ratio)
+    assert abs(np.log(300.0 / hc.alike_hands(size0)[2])) <= np.log(ratio)
+
+
+def test_lost_hands_colour_allows_shading():
+    """A hand in its shade (the frame-0 colour scaled by 0.75) is within the colour distance
+    after the brightness gain, not before; another hue at the same brightness is not."""
+    from dancestream.stages import hand_check as hc
+
+    ref = np.array([183.0, 161.0, 141.0])
+    cols = np.array([0.75 * ref, 0.75 * ref[[2, 1, 0]], ref])
+    plain = hc.shaded_distance(cols, ref)
+    shaded = hc.shaded_distance(cols, ref, 1.5)
+    assert plain[0] > 35.0 and shaded[0] < 1.0
+    assert shaded[1] > 35.0 and shaded[2] == 0.0
+    assert hc.shaded_distance(0.5 * ref[None], ref, 1.5)[0] > 35.0  # darker than the gain allows
+
+
 def test_bare_feet_below_a_robe_outweigh_its_cloth(tracked3, coarse3):
     """Cloth hanging in front of the shins (a robe pulled forward by a lifted knee) drags the
     feet off the floor blobs; with the points below the frame-0 feet slab weighted up

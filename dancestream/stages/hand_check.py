@@ -69,6 +69,18 @@ def check_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: np.ndar
 GATE = (0.16, 0.6, 0.08)
 
 
+def alike_hands(size0: np.ndarray) -> np.ndarray:
+    """Frame-0 skin sizes ``(A,)`` with every seen hand's (> 0) raised to the larger of the two:
+    a person's hands are alike, and the frame-0 view may show one of them only in part (p59, 6
+    cameras: left 31, right 181 voxels; the left hand later seen whole at 270-410 voxels was
+    then no hand by its size). The face and hands not seen at frame 0 keep theirs."""
+    out = np.array(size0, dtype=np.float64, copy=True)
+    rows = [k for k in HAND_ROWS if out[k] > 0]
+    if rows:
+        out[rows] = out[rows].max()
+    return out
+
+
 def hands_seen(anchors: np.ndarray) -> bool:
     """Whether any hand row of ``anchors`` ``(A, 3)`` is a seen (finite) position."""
     return bool(np.isfinite(anchors[list(HAND_ROWS)]).all(axis=1).any())
@@ -98,9 +110,23 @@ def hand_allowed(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.n
     return out
 
 
+def shaded_distance(colours: np.ndarray, ref: np.ndarray, shading: float = 1.0) -> np.ndarray:
+    """RGB distance ``(R,)`` of colours ``(R, 3)`` from ``ref`` ``(3,)`` after each colour is
+    scaled by the brightness gain (within ``[1 / shading, shading]``) that brings its channel sum
+    to ``ref``'s: shading scales a surface's RGB, its chromaticity stays (``shading`` 1: the
+    plain distance)."""
+    c = np.asarray(colours, dtype=np.float64).reshape(-1, 3)
+    ref = np.asarray(ref, dtype=np.float64)
+    if shading > 1.0:
+        gain = np.clip(ref.sum() / np.maximum(c.sum(axis=1), 1e-9), 1.0 / shading, shading)
+        c = c * gain[:, None]
+    return np.linalg.norm(c - ref, axis=1)
+
+
 def lost_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.ndarray, sizes: np.ndarray, colours: np.ndarray,
                pick: np.ndarray, size0: np.ndarray, colour0: np.ndarray, size_ratio: float = 2.0, colour_dist: float = 30.0,
-               neck: float = GATE[0], reach: float = GATE[2]) -> np.ndarray:
+               neck: float = GATE[0], reach: float = GATE[2], dist_scale: float = 0.0,
+               shading: float = 1.0, shrink: float = 0.0) -> np.ndarray:
     """Hands seen away from where the predicted pose ``(W, o)`` puts them: for each hand row
     that took no region (``pick`` < 0), the unused skin region (centroids ``(R, 3)``, sizes
     ``(R,)``, mean colours ``(R, 3)``) of a hand's size (within a factor ``size_ratio`` of the
@@ -108,7 +134,17 @@ def lost_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.nda
     arm's end as far as the torso tells it (not within ``neck`` m of the neck, within the arm's
     reach + ``reach`` of the shoulder; the elbow's test of :func:`hand_allowed` is left out: a
     lost arm's elbow is where the prediction went wrong). Best by size and colour, each region
-    once.
+    once; with ``dist_scale`` > 0 (m) also by the distance ``r`` from where the prediction puts
+    the hand, ``(r / dist_scale)^2``: both hands lost together (held on the chest, close to each
+    other) see two regions of the same colour, and size and colour alone gave each hand the
+    other's (p41 f159-161: each region 14-19 cm from its own hand's prediction, 32-39 cm from
+    the other's; the arms re-seeded across the chest and were rejected, lying outside the hull).
+    With ``shading`` > 1 a region's colour is compared after a brightness gain within
+    ``[1 / shading, shading]`` (:func:`shaded_distance`): a hand held against the body is in
+    its shade (p41 f158: RGB (140, 114, 104) against the frame-0 (183, 161, 141), 74 apart, 10
+    after the gain). With ``shrink`` > ``size_ratio`` a region may be up to ``shrink`` times
+    smaller than ``size0`` (a hand pressed on the body shows fewer surface voxels: p61's folded
+    right hand 40-95 voxels, 318 at frame 0), still at most ``size_ratio`` times larger.
 
     A hand lost while hidden (held on the chest, behind the other arm) is far from the
     prediction by the time it is seen again, so the gate around the prediction never takes it
@@ -123,15 +159,19 @@ def lost_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.nda
         return out
     used = set(int(r) for r in np.asarray(pick) if r >= 0)
     ok = hand_allowed(model, W, o, c, neck=neck, elbow=0.0, reach=reach)
+    predicted = np.array([o[i] + W[i] @ model.skin_offset[i] for i in ANCHOR_PART])
     cost = np.full((len(ANCHOR_PART), len(c)), np.inf)
     for k in HAND_ROWS:
         if pick[k] >= 0 or not (size0[k] > 0):
             continue
-        ls = np.abs(np.log(np.asarray(sizes, dtype=np.float64) / size0[k]))
-        dc = np.linalg.norm(np.asarray(colours, dtype=np.float64) - colour0[k], axis=1)
-        good = ok[k] & (ls <= np.log(size_ratio)) & (dc <= colour_dist)
+        lr = np.log(np.asarray(sizes, dtype=np.float64) / size0[k])
+        ls = np.abs(lr) / np.where(lr < 0, np.log(max(shrink, size_ratio)), np.log(size_ratio))  # 1 at the bound
+        dc = shaded_distance(colours, colour0[k], shading)
+        good = ok[k] & (ls <= 1.0) & (dc <= colour_dist)
         good[list(used)] = False
-        cost[k, good] = (ls[good] / np.log(size_ratio)) ** 2 + (dc[good] / colour_dist) ** 2
+        cost[k, good] = ls[good] ** 2 + (dc[good] / colour_dist) ** 2
+        if dist_scale > 0 and np.all(np.isfinite(predicted[k])):
+            cost[k, good] += (np.linalg.norm(c[good] - predicted[k], axis=1) / dist_scale) ** 2
     while np.isfinite(cost).any():
         k, r = np.unravel_index(np.argmin(cost), cost.shape)
         out[k] = r

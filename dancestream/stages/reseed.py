@@ -145,6 +145,7 @@ def reseed_limbs(
     loose_bent: bool = False,
     found: np.ndarray | None = None,
     found_tol: float = 0.05,
+    found_keep: float = 0.9,
     new_share: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
     """Detect limbs whose fit degraded and re-seed them.
@@ -192,7 +193,7 @@ def reseed_limbs(
     a lost arm; its candidate (the arm bent toward it, :func:`bent_towards`, and fitted with it
     as the hand's anchor) is tried first and kept only when the fitted hand lands within ``found_tol`` m of it
     (:func:`~dancestream.stages.hand_check.hand_offsets`), no part of the arm lies mostly outside
-    the hull, and the arm explains at least 0.9 of its current weight.
+    the hull, and the arm explains at least ``found_keep`` of its current weight.
 
     With ``new_share`` > 0, a candidate other than a found hand's is kept only when the weight
     new to the body (explained by no part before, :func:`new_weight`: the limb's gain less what
@@ -336,7 +337,7 @@ def reseed_limbs(
             s2 = limb_score(model, h2, a, c, capped)
             if new_share > 0 and not by_found and not gain_is_new(base, new_weight(have_sub, h2), gain, new_share):
                 continue  # the limb's gain is mostly its neighbours' points
-            if s2 > (0.9 * base if by_found else gain * best[0]):
+            if s2 > (found_keep * base if by_found else gain * best[0]):
                 best = (s2, a2, r2, inf2)
         if best[1] is not ang:
             _, ang, rt, _ = best

@@ -79,6 +79,18 @@ HAND_CHECK = 0.05
 HAND_TRUST = 0.02
 #: Lost hands (plain clothes): (size ratio, RGB distance) of hand_check.lost_hands.
 HAND_RESEED = (3.0, 35.0)
+#: Plain clothes: distance scale (m) of a lost hand's region from its predicted hand
+#: (hand_check.lost_hands' dist_scale; 0: size and colour only).
+LOST_HAND_SCALE = 0.2
+#: Plain clothes: brightness gain (at most) a lost hand's region colour is compared after
+#: (hand_check.lost_hands' shading; 1: plain RGB distance).
+LOST_HAND_SHADING = 1.0
+#: Plain clothes: share of its current weight an arm re-seeded onto a found hand must explain
+#: (reseed.reseed_limbs' found_keep).
+FOUND_KEEP = 0.9
+#: Plain clothes: a lost hand's region may be this many times smaller than the frame-0 hand
+#: (hand_check.lost_hands' shrink; at most hand_reseed's size ratio: symmetric).
+LOST_HAND_SHRINK = 6.0
 #: Plain clothes: smallest frame-0 skin region (voxels at 1 cm) taken for a hand model; plain
 #: tuning takes' frame-0 hands have 58-407 voxels, a 16-voxel speckle once made p43's.
 HAND_MIN = 30.0
@@ -146,6 +158,11 @@ class TrackerStatic:
     loose_bent: bool = True  # loose clothes: an arm re-seeded toward its hand starts bent toward it, its elbow nearest the current one (reseed_limbs' loose_bent)
     face_split: float = 0.1  # with face_reseed: no re-seed when the face tracked near the prediction lies this far (m) from the face at the hull's top (two faces seen; 0: off)
     hand_reseed: tuple = HAND_RESEED  # plain clothes: (size ratio, colour distance) of hand_check.lost_hands, hands seen far from the prediction re-seed their arm; (): off
+    lost_hand_shading: float = LOST_HAND_SHADING  # plain clothes: lost hands' colours compared after a brightness gain within [1/x, x] (hand_check.lost_hands' shading; 1: off)
+    lost_hand_shrink: float = LOST_HAND_SHRINK  # plain clothes: lost hands' regions may be this many times smaller than the frame-0 hand (hand_check.lost_hands' shrink; below hand_reseed's size ratio: symmetric)
+    hands_alike: bool = True  # plain clothes: both hands' frame-0 skin sizes taken as the larger of the two (hand_check.alike_hands)
+    found_keep: float = FOUND_KEEP  # plain clothes: an arm re-seeded onto a found hand is kept explaining at least this share of its current weight (reseed_limbs' found_keep)
+    lost_hand_scale: float = LOST_HAND_SCALE  # plain clothes: lost hands' regions scored by their distance from the predicted hands too (m; hand_check.lost_hands' dist_scale; 0: off)
     loose_hands: bool = True  # loose clothes: hands not found near their prediction searched within the arm's reach for the limb re-seeds (lost_hands)
     feet_lateral: float = 0.05  # loose clothes: the two feet seen are matched to the shins by their order along the hip line when this far apart along it (m; 0: by distance)
     loose_label_core: float = 1.0  # loose clothes: final labels' containment from the cores with radii x this (0: the frame-0 labelling sections)
@@ -335,6 +352,26 @@ class EllipsoidTracker(FoldStage):
         least 0.9 of its current weight; the hand is then an anchor of the frame. Default
         (3.0, 35.0); () switches it off. 300-frame plain p41 (with ``plain_fit``): the right arm
         lost f159-169 (hand seen 2-4 cm from the truth, the fit 26-51 cm away) taken back at f162.
+    lost_hand_scale : float
+        Plain clothes (not loose): the lost hands' regions are also scored by their distance
+        from where the prediction puts each hand, ``(r / lost_hand_scale)^2`` (default 0.2 m;
+        0: size and colour only): two hands lost together (held close on the chest) took each
+        other's regions, and the arms re-seeded across the chest were rejected (p41 f159-161).
+    lost_hand_shrink : float
+        Plain clothes (not loose): a lost hand's region may be up to this many times smaller
+        than the frame-0 hand (default 6; growth stays bounded by ``hand_reseed``'s size
+        ratio): a hand pressed on the body shows few surface voxels (p61's folded right hand
+        40-95 of 318), and the arm stuck forward and low was never re-seeded onto it.
+    hands_alike : bool
+        Plain clothes (not loose): both hands' frame-0 sizes are the larger of the two
+        (:func:`~dancestream.stages.hand_check.alike_hands`; default True), for the hand
+        search and the lost hands: with 6 cameras p59's left hand showed 31 voxels at frame 0
+        (the right 181), and then the whole left hand (270-410 voxels) was no hand by its size.
+    lost_hand_shading, found_keep : float
+        Plain clothes (not loose): lost hands' colours compared after a brightness gain within
+        ``[1 / x, x]`` (:func:`~dancestream.stages.hand_check.shaded_distance`; default 1: off;
+        1.5 took shaded cloth for a hand, p61 f68-72), and the share of its current weight an
+        arm re-seeded onto a found hand must explain (default 0.9, as before).
     plain_fit : dict
         :class:`~dancestream.stages.fitting.FitParams` overrides in plain clothes (not loose);
         default ``{"torso_guard": 1.0}``: hull points deep in the Body/Waist core are not the
@@ -551,6 +588,11 @@ class EllipsoidTracker(FoldStage):
             face_turn=bool(g("face_turn", False)), face_flip=bool(g("face_flip", False)), face_split=float(g("face_split", 0.1)),
             loose_arm_outside=bool(g("loose_arm_outside", False)), loose_bent=bool(g("loose_bent", True)),
             hand_reseed=tuple(float(v) for v in g("hand_reseed", HAND_RESEED)),
+            lost_hand_scale=float(g("lost_hand_scale", LOST_HAND_SCALE)),
+            found_keep=float(g("found_keep", FOUND_KEEP)),
+            hands_alike=bool(g("hands_alike", True)),
+            lost_hand_shrink=float(g("lost_hand_shrink", LOST_HAND_SHRINK)),
+            lost_hand_shading=float(g("lost_hand_shading", LOST_HAND_SHADING)),
             loose_label_core=float(g("loose_label_core", 1.0)), feet_lateral=float(g("feet_lateral", 0.05)),
             loose_hands=bool(g("loose_hands", True)), knee_fold=float(g("knee_fold", 0.02)),
             held_yaw=tuple(float(v) for v in g("held_yaw", HELD_YAW)),
@@ -692,6 +734,8 @@ class EllipsoidTracker(FoldStage):
         predicted = np.where(np.isfinite(predicted), predicted, prev_skin)
         regions = sk.skin_regions(inputs["colour/surface"], inputs["colour/rgb"], grid, occupied=idx, model=skm, near=None if skm is None else predicted)
         size0 = np.array([m.skin_size[i] for i in ANCHOR_PART])
+        if not loose and static.hands_alike:
+            size0 = hc.alike_hands(size0)
         colour0 = np.array([m.skin_colour[i] for i in ANCHOR_PART])
         allowed = hc.hand_allowed(m, W0, o0, regions.centroid, *static.hand_gate) if static.hand_gate else None
         pick = sk.track_robust(regions, predicted, size0, colour0, **dict(static.anchor_gate), allowed=allowed)
@@ -725,7 +769,9 @@ class EllipsoidTracker(FoldStage):
         found = np.full((len(ANCHORS), 3), np.nan)  # hands seen far from the prediction: re-seed candidates
         lost = -np.ones(len(ANCHORS), dtype=np.int64)
         if static.hand_reseed and not loose:
-            lost = hc.lost_hands(m, W0, o0, regions.centroid, regions.size, regions.colour, pick, size0, colour0, *static.hand_reseed)
+            lost = hc.lost_hands(m, W0, o0, regions.centroid, regions.size, regions.colour, pick, size0, colour0, *static.hand_reseed,
+                                  dist_scale=static.lost_hand_scale, shading=static.lost_hand_shading,
+                                  shrink=static.lost_hand_shrink)
             found[lost >= 0] = regions.centroid[lost[lost >= 0]]
         # articulated fit on block-averaged hull points
         cpts, cw, inv = coarse_with_inverse(idx, pts, static.coarse)
@@ -769,7 +815,8 @@ class EllipsoidTracker(FoldStage):
                                                     capped=static.limb_capped, veto=static.anchor_veto,
                                                     unexplained_ratio=static.limb_unexplained, sweep=static.limb_sweep, lost_ratio=static.limb_lost,
                                                     feet_seen=seen, loose_ratio=static.loose_ratio, found=found,
-                                                    outside_arms=static.loose_arm_outside, loose_bent=static.loose_bent, new_share=static.limb_new)
+                                                    outside_arms=static.loose_arm_outside, loose_bent=static.loose_bent, new_share=static.limb_new,
+                                                    found_keep=static.found_keep)
         for k in np.flatnonzero(lost >= 0):  # a found hand whose arm was re-seeded onto it is seen
             if reseeded[ANCHOR_PART[k]] and not np.all(np.isfinite(anchors[k])):
                 anchors[k], skin_size[k] = regions.centroid[lost[k]], regions.size[lost[k]]
