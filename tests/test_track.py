@@ -786,12 +786,14 @@ def test_lost_hands_may_shrink_but_not_grow(coarse3):
 
 def test_hands_are_alike_in_size():
     """A hand seen only in part at frame 0 (p59: 31 voxels, the other 181) is sized as the larger
-    one; the face and a hand not seen at frame 0 (0) keep theirs; with it a whole left hand (300
+    one; hands within 3x of each other (p57: 510, 1003), the face and a hand not seen at frame 0
+    (0) keep theirs; with it a whole left hand (300
     voxels) is a lost hand's size, without it not."""
     from dancestream.stages import hand_check as hc
 
     assert hc.alike_hands(np.array([269.0, 181.0, 31.0])).tolist() == [269.0, 181.0, 181.0]
     assert hc.alike_hands(np.array([269.0, 0.0, 31.0])).tolist() == [269.0, 0.0, 31.0]
+    assert hc.alike_hands(np.array([0.0, 510.0, 1003.0])).tolist() == [0.0, 510.0, 1003.0]  # within 3x: kept
     size0 = np.array([269.0, 181.0, 31.0])
     ratio = 3.0
     assert not abs(np.log(300.0 / size0[2])) <= np.log(ratio)

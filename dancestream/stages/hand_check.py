@@ -69,14 +69,17 @@ def check_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, anchors: np.ndar
 GATE = (0.16, 0.6, 0.08)
 
 
-def alike_hands(size0: np.ndarray) -> np.ndarray:
-    """Frame-0 skin sizes ``(A,)`` with every seen hand's (> 0) raised to the larger of the two:
-    a person's hands are alike, and the frame-0 view may show one of them only in part (p59, 6
-    cameras: left 31, right 181 voxels; the left hand later seen whole at 270-410 voxels was
-    then no hand by its size). The face and hands not seen at frame 0 keep theirs."""
+def alike_hands(size0: np.ndarray, ratio: float = 3.0) -> np.ndarray:
+    """Frame-0 skin sizes ``(A,)`` with a seen hand (> 0) under ``1 / ratio`` of the other's
+    raised to the other's: a person's hands are alike, and the frame-0 view may show one of
+    them only in part (p59, 6 cameras: left 31, right 181 voxels; the left hand later seen
+    whole at 270-410 voxels was then no hand by its size). Hands within ``ratio`` of each other
+    keep theirs: the larger may be the one that took in more than the hand (p57: 510 and 1003;
+    raising the right to 1003 lost it in three more runs). The face and hands not seen at
+    frame 0 keep theirs."""
     out = np.array(size0, dtype=np.float64, copy=True)
     rows = [k for k in HAND_ROWS if out[k] > 0]
-    if rows:
+    if len(rows) == 2 and out[rows].max() >= ratio * out[rows].min():
         out[rows] = out[rows].max()
     return out
 

@@ -160,7 +160,7 @@ class TrackerStatic:
     hand_reseed: tuple = HAND_RESEED  # plain clothes: (size ratio, colour distance) of hand_check.lost_hands, hands seen far from the prediction re-seed their arm; (): off
     lost_hand_shading: float = LOST_HAND_SHADING  # plain clothes: lost hands' colours compared after a brightness gain within [1/x, x] (hand_check.lost_hands' shading; 1: off)
     lost_hand_shrink: float = LOST_HAND_SHRINK  # plain clothes: lost hands' regions may be this many times smaller than the frame-0 hand (hand_check.lost_hands' shrink; below hand_reseed's size ratio: symmetric)
-    hands_alike: bool = True  # plain clothes: both hands' frame-0 skin sizes taken as the larger of the two (hand_check.alike_hands)
+    hands_alike: bool = True  # plain clothes: a hand's frame-0 skin size under a third of the other's raised to the other's (hand_check.alike_hands)
     found_keep: float = FOUND_KEEP  # plain clothes: an arm re-seeded onto a found hand is kept explaining at least this share of its current weight (reseed_limbs' found_keep)
     lost_hand_scale: float = LOST_HAND_SCALE  # plain clothes: lost hands' regions scored by their distance from the predicted hands too (m; hand_check.lost_hands' dist_scale; 0: off)
     loose_hands: bool = True  # loose clothes: hands not found near their prediction searched within the arm's reach for the limb re-seeds (lost_hands)
@@ -363,8 +363,8 @@ class EllipsoidTracker(FoldStage):
         ratio): a hand pressed on the body shows few surface voxels (p61's folded right hand
         40-95 of 318), and the arm stuck forward and low was never re-seeded onto it.
     hands_alike : bool
-        Plain clothes (not loose): both hands' frame-0 sizes are the larger of the two
-        (:func:`~dancestream.stages.hand_check.alike_hands`; default True), for the hand
+        Plain clothes (not loose): a hand's frame-0 size under a third of the other's is
+        raised to the other's (:func:`~dancestream.stages.hand_check.alike_hands`; default True), for the hand
         search and the lost hands: with 6 cameras p59's left hand showed 31 voxels at frame 0
         (the right 181), and then the whole left hand (270-410 voxels) was no hand by its size.
     lost_hand_shading, found_keep : float
