@@ -372,6 +372,11 @@ class EllipsoidTracker(FoldStage):
         ``[1 / x, x]`` (:func:`~dancestream.stages.hand_check.shaded_distance`; default 1: off;
         1.5 took shaded cloth for a hand, p61 f68-72), and the share of its current weight an
         arm re-seeded onto a found hand must explain (default 0.9, as before).
+        300-frame plain tuning takes, failure frames (longest) main 3c91f0d -> with
+        ``lost_hand_scale``, ``lost_hand_shrink`` and ``hands_alike``: p41 6 (5) -> 4 (4), p47 9 (6)
+        -> 3 (3), p57 26 (11) -> 25 (11), p59 11 (5) -> 10 (6), p61 13 (4) -> 0; MPJPE 1.86 ->
+        1.78, 1.79 -> 1.79, 2.55 -> 2.56, 2.64 -> 2.49, 2.06 -> 2.02 cm. With ``lost_hand_shading``
+        1.5 too (and ``hands_alike`` off): p41 3 (3), p47 1 (1) but MPJPE 2.07, p59 16 (4), p61 5 (5).
     plain_fit : dict
         :class:`~dancestream.stages.fitting.FitParams` overrides in plain clothes (not loose);
         default ``{"torso_guard": 1.0}``: hull points deep in the Body/Waist core are not the
