@@ -112,7 +112,7 @@ FACE_REACH = 0.7
 PLAIN_NEW = 0.0
 #: Loose clothes: (skin share, max cost) of the hands searched within the arm's reach (``far_hands``; share 0: the skin model's own).
 FAR_HANDS = (0.5, 0.5)
-#: Loose clothes: the far-hands search guarded against the other arm's hand (``far_cross``; off: see the class docstring).
+#: Loose clothes: the far-hands search guarded against the other arm's hand (``far_cross``).
 FAR_CROSS = True
 #: Loose clothes: a far hand lies within the forearm and hand's length plus this (m) of its predicted elbow (``far_elbow``; inf: off).
 FAR_ELBOW = 0.05
@@ -502,15 +502,16 @@ class EllipsoidTracker(FoldStage):
         hand lies beyond the gate and the hand check, and was never taken again (default True;
         seed 42, frames 165-240: 6.7 -> 4.3 cm).
     far_hands, far_cross, far_elbow : tuple, bool, float
-        That search's (skin share, max cost) (default (0.0, 2.5); share 0: the skin model's
-        own, 0.1) and its guards (default off). At the model's share a hand plainly seen makes
+        That search's (skin share, max cost) (default (0.5, 0.5); share 0: the skin model's
+        own, 0.1, main's search before session 10 ran at (0.0, 2.5)) and its guards (default on:
+        ``far_cross`` True, ``far_elbow`` 0.05). At the model's share a hand plainly seen makes
         no region (k46 f164-289 the left hand 6-10 cm from its wrist, of the frame-0 hand's size
         and colour, the arm 20-40 cm off); (0.5, 0.5) takes it, and other skin-like regions too,
         hence the guards: ``far_cross`` True takes no region nearer the other hand's predicted
         position or anchor than the lost hand's own, and gives two lost hands their regions
         jointly; ``far_elbow`` (m) takes none beyond the forearm and hand's length plus this of
         the predicted elbow (k54 f173, f182: cloth 19 and 46 cm beyond it re-seeded the arms onto
-        it). Off: with (0.5, 0.5), True, 0.10 the 300-frame kimono takes (c9 stores, colour 2),
+        it). With (0.5, 0.5), True, 0.10 the 300-frame kimono takes (c9 stores, colour 2),
         MPJPE (failure frames, longest run) main -> guarded: k46 5.23 (221, 117) -> 4.42 (153, 75),
         k50 5.03 (240, 219) -> 4.52 (212, 135), k54 5.38 (221, 167) -> 4.69 (220, 143), but k42
         5.42 (220, 107) -> 9.75 (248, 142) cm (f164, f166: cloth 22 and 33 cm from the true left
@@ -533,8 +534,9 @@ class EllipsoidTracker(FoldStage):
         k58 4.59 (195, 122) bit-identical (22 arrays each). ``far_strict`` alone: k58, k54 as
         main, k60 4.14 (160, 117) (f160-183 the left hand, 8 cm from its true wrist and 39 from
         the predicted one, rejected for lying nearer the seen right hand; ``far_cross_seen``
-        False takes it at f160). Off by default (all four defaults: main's search): better on
-        three of the six takes, the same on the others; plain p41 bit-identical with them on.
+        False takes it at f160). On by default (``far_strict`` True, ``far_cross_seen`` False):
+        better on three of the six tuning takes, the same on the others; on the fresh takes (colour
+        3) k62 the same, k64 4.58 -> 4.53 cm (144 (107) -> 142 (107)); plain clothes never run it.
     loose_arm_outside, loose_bent : bool
         In loose clothes ``loose_arm_outside`` False: an arm is not re-seeded for lying partly
         outside the hull alone, only for its hand seen away from the wrist (the points nobody
