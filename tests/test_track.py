@@ -726,6 +726,94 @@ def test_a_hand_seen_far_from_a_lost_arm_reseeds_it(phantom_take, tracked3, coar
     assert np.linalg.norm(kin.joints_from_frames(W3, o3, m.bone_length) - mot[3], axis=1).max() < 0.06
 
 
+def test_two_lost_hands_take_the_regions_nearest_their_own_arms(coarse3):
+    """Both hands lost together (held in front of the chest, close to each other): two regions of
+    a hand's colour, each where the prediction puts one hand, but each of the other hand's
+    frame-0 size and colour. By size and colour alone each hand takes the other's region (p41
+    f159-161); with the distance from the predicted hand (dist_scale) each takes its own."""
+    from dancestream.model.body import ANCHOR_PART
+    from dancestream.stages import hand_check as hc
+    from dancestream.stages import reseed as rs
+    from dancestream.stages.track import anchor_positions
+
+    m, _, _ = coarse3
+    ang, root = m.rest_angle.copy(), np.zeros(3)
+    W, o = m.frames(ang, root)
+    front = o[1] + 0.25 * W[1][:, 0]  # down the chest from the neck
+    fwd = np.cross(W[1][:, 0], o[4] - o[2])
+    fwd /= np.linalg.norm(fwd)
+    side = (o[2] - o[4]) / np.linalg.norm(o[2] - o[4])
+    for (a, c), s in (((2, 3), 1.0), ((4, 5), -1.0)):  # each hand 9 cm to its own side, in front
+        target = front + 0.2 * fwd + s * 0.09 * side
+        ang = rs.bent_towards(m, ang, root, a, c, target, hc.hand_distance(m, c))
+    W, o = m.frames(ang, root)
+    hands = anchor_positions(m, W, o)[1:]
+    assert 0.08 < np.linalg.norm(hands[0] - hands[1]) < 0.3
+    size0 = np.array([m.skin_size[i] for i in ANCHOR_PART], dtype=np.float64)
+    size0[1:] = [200.0, 120.0]
+    colour0 = np.array([[170.0, 140.0, 120.0], [180.0, 150.0, 130.0], [170.0, 140.0, 122.0]])
+    # region 0 near the right hand looks like the left one, region 1 near the left like the right
+    cents = hands + [0.0, 0.0, 0.01]
+    sizes = size0[[2, 1]]
+    cols = colour0[[2, 1]]
+    pick = np.array([-1, -1, -1])
+    swapped = hc.lost_hands(m, W, o, cents, sizes, cols, pick, size0, colour0, 3.0, 35.0)
+    assert swapped[1:].tolist() == [1, 0]
+    own = hc.lost_hands(m, W, o, cents, sizes, cols, pick, size0, colour0, 3.0, 35.0, dist_scale=0.2)
+    assert own[1:].tolist() == [0, 1]
+
+
+def test_lost_hands_may_shrink_but_not_grow(coarse3):
+    """A hand pressed on the body shows fewer surface voxels (p61: 40-95 of 318): with ``shrink``
+    6 a region five times smaller than the frame-0 hand is a lost hand, one five times larger
+    is not (``size_ratio`` 3 still bounds growth); without ``shrink`` neither."""
+    from dancestream.model.body import ANCHOR_PART
+    from dancestream.stages import hand_check as hc
+    from dancestream.stages.track import anchor_positions
+
+    m, _, _ = coarse3
+    W, o = m.frames(m.rest_angle, np.zeros(3))
+    hand = anchor_positions(m, W, o)[2]
+    size0 = np.array([400.0, 200.0, 200.0])
+    colour0 = np.array([[170.0, 140.0, 120.0]] * 3)
+    pick = np.array([-1, -1, -1])
+    cents = (hand + [0.0, 0.0, 0.02])[None]
+    for size, shrink, want in ((40.0, 6.0, 0), (40.0, 0.0, -1), (1000.0, 6.0, -1), (100.0, 0.0, 0)):
+        got = hc.lost_hands(m, W, o, cents, np.array([size]), colour0[:1], pick, size0, colour0, 3.0, 35.0, shrink=shrink)
+        assert got[2] == want, (size, shrink, got)
+    assert ANCHOR_PART[2] == 5
+
+
+def test_hands_are_alike_in_size():
+    """A hand seen only in part at frame 0 (p59: 31 voxels, the other 181) is sized as the larger
+    one; hands within 3x of each other (p57: 510, 1003), the face and a hand not seen at frame 0
+    (0) keep theirs; with it a whole left hand (300
+    voxels) is a lost hand's size, without it not."""
+    from dancestream.stages import hand_check as hc
+
+    assert hc.alike_hands(np.array([269.0, 181.0, 31.0])).tolist() == [269.0, 181.0, 181.0]
+    assert hc.alike_hands(np.array([269.0, 0.0, 31.0])).tolist() == [269.0, 0.0, 31.0]
+    assert hc.alike_hands(np.array([0.0, 510.0, 1003.0])).tolist() == [0.0, 510.0, 1003.0]  # within 3x: kept
+    size0 = np.array([269.0, 181.0, 31.0])
+    ratio = 3.0
+    assert not abs(np.log(300.0 / size0[2])) <= np.log(ratio)
+    assert abs(np.log(300.0 / hc.alike_hands(size0)[2])) <= np.log(ratio)
+
+
+def test_lost_hands_colour_allows_shading():
+    """A hand in its shade (the frame-0 colour scaled by 0.75) is within the colour distance
+    after the brightness gain, not before; another hue at the same brightness is not."""
+    from dancestream.stages import hand_check as hc
+
+    ref = np.array([183.0, 161.0, 141.0])
+    cols = np.array([0.75 * ref, 0.75 * ref[[2, 1, 0]], ref])
+    plain = hc.shaded_distance(cols, ref)
+    shaded = hc.shaded_distance(cols, ref, 1.5)
+    assert plain[0] > 35.0 and shaded[0] < 1.0
+    assert shaded[1] > 35.0 and shaded[2] == 0.0
+    assert hc.shaded_distance(0.5 * ref[None], ref, 1.5)[0] > 35.0  # darker than the gain allows
+
+
 def test_bare_feet_below_a_robe_outweigh_its_cloth(tracked3, coarse3):
     """Cloth hanging in front of the shins (a robe pulled forward by a lifted knee) drags the
     feet off the floor blobs; with the points below the frame-0 feet slab weighted up
@@ -868,6 +956,114 @@ def test_lost_hands_are_found_within_the_arms_reach(phantom_take):
         near = np.linalg.norm(g.centres(idx) - seen[k], axis=1) < 0.12
         gone[tuple(idx[near].T)] = False
     assert np.isnan(lh.far_hands(m, W2, o2, lost, gone, fr["colour/rgb"], g, idx, skm, **kw)[1:]).all()
+
+
+def test_a_lost_hand_does_not_take_the_other_arms_hand(phantom_take):
+    """Where the arms cross, the other hand may lie within a lost hand's reach: with ``cross``
+    the far-hands search does not take a region better explained by the other arm (nearer its
+    predicted hand, or its anchor) for the lost one, and two lost hands share the regions out
+    jointly; without it the first lost hand took the other's."""
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import labelling as lb
+    from dancestream.stages import lost_hands as lh
+    from dancestream.stages.fitting import apply_update
+    from dancestream.stages.skin import NEAR_PRIOR, SkinModel
+
+    g, mot, frames, _ = phantom_take
+    st = EllipsoidTracker(skin_model=True)
+    _, model, outs = drive(st, _context(g, mot[0], N_FRAMES), frames[:4])
+    m, skm = BodyModel.from_store(model), SkinModel.from_array(model["model/skin_model"])
+    last, fr = outs[-1], frames[3]
+    idx = lb.occupied_voxels(fr["hull/occupancy"])
+    seen = last["pose/skin_position"]
+    ang, root = last["pose/joint_angle"], last["pose/joint_position"][0]
+    W, o = m.frames(ang, root)
+    delta = np.zeros((11, 3))
+    delta[2] = W[1][:, 2] * np.deg2rad(70.0)  # the right arm turned down: its hand far from the pose's
+    a2, r2 = apply_update(ang, root, W, np.zeros(3), delta)
+    W2, o2 = m.frames(a2, r2)
+    # ... and predicted across the body (the arms crossing): the left hand lies within its reach
+    o2[2:4] += (seen[2] - o2[2]) * [0.0, 0.6, 0.0]
+    assert np.linalg.norm(seen[2] - o2[2]) < m.bone_length[2] + m.bone_length[3]
+    # the right hand unseen (hidden in its sleeve): only the left hand's region is left
+    surf = fr["colour/surface"].copy()
+    near = np.linalg.norm(g.centres(idx) - seen[1], axis=1) < 0.12
+    surf[tuple(idx[near].T)] = False
+    lost = seen.copy()
+    lost[1:] = np.nan
+    kw = dict(prior=NEAR_PRIOR, max_cost=50.0)  # loose: any region of about a hand's size and colour
+    loose = lh.far_hands(m, W2, o2, lost, surf, fr["colour/rgb"], g, idx, skm, **kw)
+    assert np.linalg.norm(loose[1] - seen[2]) < 0.03 and np.isnan(loose[2]).all()  # the failure guarded against
+    safe = lh.far_hands(m, W2, o2, lost, surf, fr["colour/rgb"], g, idx, skm, cross=True, **kw)
+    assert np.isnan(safe[1]).all() and np.linalg.norm(safe[2] - seen[2]) < 0.03
+    # a region beyond the forearm and hand's reach of the lost arm's predicted elbow is not its hand
+    d0 = np.linalg.norm(m.skin_offset[3] - [m.bone_length[3], 0.0, 0.0])
+    beyond = np.linalg.norm(seen[2] - o2[3]) - m.bone_length[3] - d0
+    assert beyond > 0.05
+    assert np.isnan(lh.far_hands(m, W2, o2, lost, surf, fr["colour/rgb"], g, idx, skm, elbow_reach=beyond - 0.05, **kw)[1]).all()
+    assert np.isfinite(lh.far_hands(m, W2, o2, lost, surf, fr["colour/rgb"], g, idx, skm, elbow_reach=beyond + 0.05, **kw)[1]).all()
+    # the left hand seen at its anchor, its arm predicted elsewhere: the anchor alone keeps the
+    # right hand off its region (the gap around other anchors off: face_gap -1)
+    one = lost.copy()
+    one[2] = seen[2]
+    W3, o3 = W2.copy(), o2.copy()
+    o3[4:6] += [0.0, 1.0, 0.0]
+    kw.update(face_gap=-1.0)
+    assert np.isfinite(lh.far_hands(m, W3, o3, one, surf, fr["colour/rgb"], g, idx, skm, **kw)[1]).all()
+    assert np.isnan(lh.far_hands(m, W3, o3, one, surf, fr["colour/rgb"], g, idx, skm, cross=True, **kw)[1]).all()
+
+
+def test_strict_far_hands_first_keep_a_hand_the_guarded_search_rejects(phantom_take):
+    """Hands held together, the lost right hand's prediction further off than the seen left
+    hand: the guarded (cross) search rejects the true right hand as nearer the left one (k58
+    f30); searched strictly first (unguarded) and loosely only for what that leaves lost, it is
+    taken, and a hand the strict search misses is still found by the loose one."""
+    from dancestream.model.body import BodyModel
+    from dancestream.stages import labelling as lb
+    from dancestream.stages import lost_hands as lh
+    from dancestream.stages.fitting import apply_update
+    from dancestream.stages.skin import NEAR_PRIOR, SkinModel
+
+    g, mot, frames, _ = phantom_take
+    st = EllipsoidTracker(skin_model=True)
+    _, model, outs = drive(st, _context(g, mot[0], N_FRAMES), frames[:4])
+    m, skm = BodyModel.from_store(model), SkinModel.from_array(model["model/skin_model"])
+    last, fr = outs[-1], frames[3]
+    idx = lb.occupied_voxels(fr["hull/occupancy"])
+    seen = last["pose/skin_position"]
+    ang, root = last["pose/joint_angle"], last["pose/joint_position"][0]
+    W, o = m.frames(ang, root)
+    delta = np.zeros((11, 3))
+    delta[2] = W[1][:, 2] * np.deg2rad(70.0)  # the right arm turned down: its predicted hand far off
+    a2, r2 = apply_update(ang, root, W, np.zeros(3), delta)
+    W2, o2 = m.frames(a2, r2)
+    pred = o2[3] + W2[3] @ m.skin_offset[3]
+    # the left hand seen 0.15 m from the right one (held together; outside the 0.12 m gap)
+    toward = (pred - seen[1]) / np.linalg.norm(pred - seen[1])
+    side = np.cross(toward, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    lost = seen.copy()
+    lost[1] = np.nan
+    lost[2] = seen[1] + 0.15 * side
+    assert np.linalg.norm(seen[1] - pred) > np.linalg.norm(seen[1] - lost[2])
+    args = (m, W2, o2, lost, fr["colour/surface"], fr["colour/rgb"], g, idx, skm)
+    kw = dict(prior=NEAR_PRIOR, max_cost=50.0)
+    assert np.linalg.norm(lh.far_hands(*args, **kw)[1] - seen[1]) < 0.03  # unguarded: taken
+    assert np.isnan(lh.far_hands(*args, cross=True, **kw)[1]).all()  # the cross guard rejects it
+    both = lh.strict_then_loose(*args, strict=kw, cross=True, **kw)
+    assert np.linalg.norm(both[1] - seen[1]) < 0.03
+    # the strict search misses it (max cost 0): the loose one finds it (unguarded), or, guarded, not
+    assert np.linalg.norm(lh.strict_then_loose(*args, strict=dict(prior=NEAR_PRIOR, max_cost=0.0), **kw)[1] - seen[1]) < 0.03
+    assert np.isnan(lh.strict_then_loose(*args, strict=dict(prior=NEAR_PRIOR, max_cost=0.0), cross=True, **kw)[1]).all()
+    # a seen other hand's region is kept off by the gap already: with cross_seen False the cross
+    # guard tests only the other hands that are lost too, and the right hand is taken (k60 f160)
+    assert np.linalg.norm(lh.far_hands(*args, cross=True, cross_seen=False, **kw)[1] - seen[1]) < 0.03
+    # ... but a lost other hand is still tested: nearer the left arm's prediction, not taken
+    both_lost = lost.copy()
+    both_lost[2] = np.nan
+    o4 = o2.copy()
+    o4[4:6] += seen[1] + 0.05 * side - (o2[5] + W2[5] @ m.skin_offset[5])  # the left arm predicted 5 cm from the right hand
+    assert np.isnan(lh.far_hands(m, W2, o4, both_lost, fr["colour/surface"], fr["colour/rgb"], g, idx, skm, cross=True, cross_seen=False, **kw)[1]).all()
 
 
 def test_knee_folded_backwards_under_a_robe_is_turned_to_the_front(tracked3):

@@ -79,6 +79,18 @@ HAND_CHECK = 0.05
 HAND_TRUST = 0.02
 #: Lost hands (plain clothes): (size ratio, RGB distance) of hand_check.lost_hands.
 HAND_RESEED = (3.0, 35.0)
+#: Plain clothes: distance scale (m) of a lost hand's region from its predicted hand
+#: (hand_check.lost_hands' dist_scale; 0: size and colour only).
+LOST_HAND_SCALE = 0.2
+#: Plain clothes: brightness gain (at most) a lost hand's region colour is compared after
+#: (hand_check.lost_hands' shading; 1: plain RGB distance).
+LOST_HAND_SHADING = 1.0
+#: Plain clothes: share of its current weight an arm re-seeded onto a found hand must explain
+#: (reseed.reseed_limbs' found_keep).
+FOUND_KEEP = 0.9
+#: Plain clothes: a lost hand's region may be this many times smaller than the frame-0 hand
+#: (hand_check.lost_hands' shrink; at most hand_reseed's size ratio: symmetric).
+LOST_HAND_SHRINK = 6.0
 #: Plain clothes: smallest frame-0 skin region (voxels at 1 cm) taken for a hand model; plain
 #: tuning takes' frame-0 hands have 58-407 voxels, a 16-voxel speckle once made p43's.
 HAND_MIN = 30.0
@@ -98,6 +110,16 @@ FACE_REACH = 0.7
 #: new_share; 0: off). Off: at 1.0 p57 f65-80 is fixed, but the arms held differently later then
 #: stick in three other folded-arm runs (failures 27 (16) -> 40 (19)); p47 17 (9) -> 14 (7).
 PLAIN_NEW = 0.0
+#: Loose clothes: (skin share, max cost) of the hands searched within the arm's reach (``far_hands``; share 0: the skin model's own).
+FAR_HANDS = (0.5, 0.5)
+#: Loose clothes: the far-hands search guarded against the other arm's hand (``far_cross``).
+FAR_CROSS = True
+#: Loose clothes: a far hand lies within the forearm and hand's length plus this (m) of its predicted elbow (``far_elbow``; inf: off).
+FAR_ELBOW = 0.05
+#: Loose clothes: the far-hands cross guard tests a seen other hand too (``far_cross_seen``).
+FAR_CROSS_SEEN = False
+#: Loose clothes: the strict far-hands search (the model's skin share, cost 2.5) first, the ``far_hands`` one for the hands it leaves lost (``far_strict``).
+FAR_STRICT = True
 
 @dataclass
 class TrackerStatic:
@@ -146,10 +168,20 @@ class TrackerStatic:
     loose_bent: bool = True  # loose clothes: an arm re-seeded toward its hand starts bent toward it, its elbow nearest the current one (reseed_limbs' loose_bent)
     face_split: float = 0.1  # with face_reseed: no re-seed when the face tracked near the prediction lies this far (m) from the face at the hull's top (two faces seen; 0: off)
     hand_reseed: tuple = HAND_RESEED  # plain clothes: (size ratio, colour distance) of hand_check.lost_hands, hands seen far from the prediction re-seed their arm; (): off
+    lost_hand_shading: float = LOST_HAND_SHADING  # plain clothes: lost hands' colours compared after a brightness gain within [1/x, x] (hand_check.lost_hands' shading; 1: off)
+    lost_hand_shrink: float = LOST_HAND_SHRINK  # plain clothes: lost hands' regions may be this many times smaller than the frame-0 hand (hand_check.lost_hands' shrink; below hand_reseed's size ratio: symmetric)
+    hands_alike: bool = True  # plain clothes: a hand's frame-0 skin size under a third of the other's raised to the other's (hand_check.alike_hands)
+    found_keep: float = FOUND_KEEP  # plain clothes: an arm re-seeded onto a found hand is kept explaining at least this share of its current weight (reseed_limbs' found_keep)
+    lost_hand_scale: float = LOST_HAND_SCALE  # plain clothes: lost hands' regions scored by their distance from the predicted hands too (m; hand_check.lost_hands' dist_scale; 0: off)
     loose_hands: bool = True  # loose clothes: hands not found near their prediction searched within the arm's reach for the limb re-seeds (lost_hands)
     feet_lateral: float = 0.05  # loose clothes: the two feet seen are matched to the shins by their order along the hip line when this far apart along it (m; 0: by distance)
     loose_label_core: float = 1.0  # loose clothes: final labels' containment from the cores with radii x this (0: the frame-0 labelling sections)
     face_reseed: float = 0.8  # loose clothes: re-seed the body from the face at the hull's top when the pose's face is elsewhere, kept at this share of the pose's score (0: off)
+    far_hands: tuple = FAR_HANDS  # loose clothes, with loose_hands: (skin share, max cost) of lost_hands.far_hands (share 0: the skin model's own)
+    far_cross: bool = FAR_CROSS  # loose clothes, with loose_hands: lost_hands.far_hands' cross guard (a region better explained by the other arm is not taken)
+    far_elbow: float = FAR_ELBOW  # loose clothes, with loose_hands: lost_hands.far_hands' elbow_reach (m; inf: off)
+    far_cross_seen: bool = FAR_CROSS_SEEN  # loose clothes, with far_cross: the cross guard also tests the other hand when it is seen (lost_hands.far_hands' cross_seen)
+    far_strict: bool = FAR_STRICT  # loose clothes, with loose_hands: main's far-hands search first, the far_hands one only for the hands it leaves lost (lost_hands.strict_then_loose)
     knee_fold: float = 0.02  # loose clothes: a knee this far (m) behind its hip-ankle line is turned to the front of it (knee_side); negative: off
     held_yaw: tuple = HELD_YAW  # plain clothes: (share, weight, drop): arms held in (both predicted wrists within share of the arm's length of the neck), the shoulder and hip lines follow the hull's slices (torso_yaw; fit.yaw_weight = weight, the shoulder slice drop m below the shoulders); (): off
 
@@ -335,6 +367,31 @@ class EllipsoidTracker(FoldStage):
         least 0.9 of its current weight; the hand is then an anchor of the frame. Default
         (3.0, 35.0); () switches it off. 300-frame plain p41 (with ``plain_fit``): the right arm
         lost f159-169 (hand seen 2-4 cm from the truth, the fit 26-51 cm away) taken back at f162.
+    lost_hand_scale : float
+        Plain clothes (not loose): the lost hands' regions are also scored by their distance
+        from where the prediction puts each hand, ``(r / lost_hand_scale)^2`` (default 0.2 m;
+        0: size and colour only): two hands lost together (held close on the chest) took each
+        other's regions, and the arms re-seeded across the chest were rejected (p41 f159-161).
+    lost_hand_shrink : float
+        Plain clothes (not loose): a lost hand's region may be up to this many times smaller
+        than the frame-0 hand (default 6; growth stays bounded by ``hand_reseed``'s size
+        ratio): a hand pressed on the body shows few surface voxels (p61's folded right hand
+        40-95 of 318), and the arm stuck forward and low was never re-seeded onto it.
+    hands_alike : bool
+        Plain clothes (not loose): a hand's frame-0 size under a third of the other's is
+        raised to the other's (:func:`~dancestream.stages.hand_check.alike_hands`; default True), for the hand
+        search and the lost hands: with 6 cameras p59's left hand showed 31 voxels at frame 0
+        (the right 181), and then the whole left hand (270-410 voxels) was no hand by its size.
+    lost_hand_shading, found_keep : float
+        Plain clothes (not loose): lost hands' colours compared after a brightness gain within
+        ``[1 / x, x]`` (:func:`~dancestream.stages.hand_check.shaded_distance`; default 1: off;
+        1.5 took shaded cloth for a hand, p61 f68-72), and the share of its current weight an
+        arm re-seeded onto a found hand must explain (default 0.9, as before).
+        300-frame plain tuning takes, failure frames (longest) main 3c91f0d -> with
+        ``lost_hand_scale``, ``lost_hand_shrink`` and ``hands_alike``: p41 6 (5) -> 4 (4), p47 9 (6)
+        -> 3 (3), p57 26 (11) -> 25 (11), p59 11 (5) -> 10 (6), p61 13 (4) -> 0; MPJPE 1.86 ->
+        1.78, 1.79 -> 1.79, 2.55 -> 2.56, 2.64 -> 2.49, 2.06 -> 2.02 cm. With ``lost_hand_shading``
+        1.5 too (and ``hands_alike`` off): p41 3 (3), p47 1 (1) but MPJPE 2.07, p59 16 (4), p61 5 (5).
     plain_fit : dict
         :class:`~dancestream.stages.fitting.FitParams` overrides in plain clothes (not loose);
         default ``{"torso_guard": 1.0}``: hull points deep in the Body/Waist core are not the
@@ -444,6 +501,42 @@ class EllipsoidTracker(FoldStage):
         the loose-limb re-seeds (not to the fit): once a forearm has sunk into its sleeve bag its
         hand lies beyond the gate and the hand check, and was never taken again (default True;
         seed 42, frames 165-240: 6.7 -> 4.3 cm).
+    far_hands, far_cross, far_elbow : tuple, bool, float
+        That search's (skin share, max cost) (default (0.5, 0.5); share 0: the skin model's
+        own, 0.1, main's search before session 10 ran at (0.0, 2.5)) and its guards (default on:
+        ``far_cross`` True, ``far_elbow`` 0.05). At the model's share a hand plainly seen makes
+        no region (k46 f164-289 the left hand 6-10 cm from its wrist, of the frame-0 hand's size
+        and colour, the arm 20-40 cm off); (0.5, 0.5) takes it, and other skin-like regions too,
+        hence the guards: ``far_cross`` True takes no region nearer the other hand's predicted
+        position or anchor than the lost hand's own, and gives two lost hands their regions
+        jointly; ``far_elbow`` (m) takes none beyond the forearm and hand's length plus this of
+        the predicted elbow (k54 f173, f182: cloth 19 and 46 cm beyond it re-seeded the arms onto
+        it). With (0.5, 0.5), True, 0.10 the 300-frame kimono takes (c9 stores, colour 2),
+        MPJPE (failure frames, longest run) main -> guarded: k46 5.23 (221, 117) -> 4.42 (153, 75),
+        k50 5.03 (240, 219) -> 4.52 (212, 135), k54 5.38 (221, 167) -> 4.69 (220, 143), but k42
+        5.42 (220, 107) -> 9.75 (248, 142) cm (f164, f166: cloth 22 and 33 cm from the true left
+        wrist, within 1 and 8 cm of the elbow's reach, re-seeded the arm; both arms lost from
+        f158); without ``far_elbow`` k54 got worse too (6.40 (262, 170)). With ``far_elbow``
+        0.05: k42 5.13 (202, 82), k46 4.42 (153, 75), k54 4.69 (220, 143) cm (k50, k52 not run).
+    far_strict, far_cross_seen : bool
+        With ``far_strict`` the far-hands search runs at the model's skin share, max cost 2.5,
+        unguarded (main's) first, and the ``far_hands`` one only for the hands that leaves lost
+        (:func:`~dancestream.stages.lost_hands.strict_then_loose`); ``far_cross_seen`` False: the
+        cross guard tests only other hands lost too (a seen hand's region is kept off by the gap).
+        With (0.5, 0.5), ``far_cross``, ``far_elbow`` 0.05 alone k58 got worse, 4.59 (195, 122) ->
+        5.76 (248, 224) cm: it missed hands main's search took (f30, hands held together: the
+        true right hand rejected by the cross guard as nearer the seen left one; f32-33, f155,
+        f164: at share 0.5 the hand regions grow into the cloth, costs over 0.5; f155 both hands
+        lost, each true hand nearer the other's prediction), so the arms were not re-seeded. Both
+        on with those, 300-frame kimono takes (c10 stores), MPJPE (failure frames, longest run)
+        main -> both: k46 5.58 (217, 117) -> 4.39 (146, 75), k52 5.27 (201, 85) -> 5.21 (196,
+        85), k60 5.02 (250, 232) -> 3.97 (148, 92) cm; k42 5.67 (235, 124), k54 4.80 (203, 129),
+        k58 4.59 (195, 122) bit-identical (22 arrays each). ``far_strict`` alone: k58, k54 as
+        main, k60 4.14 (160, 117) (f160-183 the left hand, 8 cm from its true wrist and 39 from
+        the predicted one, rejected for lying nearer the seen right hand; ``far_cross_seen``
+        False takes it at f160). On by default (``far_strict`` True, ``far_cross_seen`` False):
+        better on three of the six tuning takes, the same on the others; on the fresh takes (colour
+        3) k62 the same, k64 4.58 -> 4.53 cm (144 (107) -> 142 (107)); plain clothes never run it.
     loose_arm_outside, loose_bent : bool
         In loose clothes ``loose_arm_outside`` False: an arm is not re-seeded for lying partly
         outside the hull alone, only for its hand seen away from the wrist (the points nobody
@@ -551,9 +644,17 @@ class EllipsoidTracker(FoldStage):
             face_turn=bool(g("face_turn", False)), face_flip=bool(g("face_flip", False)), face_split=float(g("face_split", 0.1)),
             loose_arm_outside=bool(g("loose_arm_outside", False)), loose_bent=bool(g("loose_bent", True)),
             hand_reseed=tuple(float(v) for v in g("hand_reseed", HAND_RESEED)),
+            lost_hand_scale=float(g("lost_hand_scale", LOST_HAND_SCALE)),
+            found_keep=float(g("found_keep", FOUND_KEEP)),
+            hands_alike=bool(g("hands_alike", True)),
+            lost_hand_shrink=float(g("lost_hand_shrink", LOST_HAND_SHRINK)),
+            lost_hand_shading=float(g("lost_hand_shading", LOST_HAND_SHADING)),
             loose_label_core=float(g("loose_label_core", 1.0)), feet_lateral=float(g("feet_lateral", 0.05)),
             loose_hands=bool(g("loose_hands", True)), knee_fold=float(g("knee_fold", 0.02)),
             held_yaw=tuple(float(v) for v in g("held_yaw", HELD_YAW)),
+            far_hands=tuple(float(v) for v in g("far_hands", FAR_HANDS)), far_cross=bool(g("far_cross", FAR_CROSS)),
+            far_elbow=float(g("far_elbow", FAR_ELBOW)), far_strict=bool(g("far_strict", FAR_STRICT)),
+            far_cross_seen=bool(g("far_cross_seen", FAR_CROSS_SEEN)),
         )
 
     # ------------------------------------------------------------------------------------ frame 0
@@ -692,6 +793,8 @@ class EllipsoidTracker(FoldStage):
         predicted = np.where(np.isfinite(predicted), predicted, prev_skin)
         regions = sk.skin_regions(inputs["colour/surface"], inputs["colour/rgb"], grid, occupied=idx, model=skm, near=None if skm is None else predicted)
         size0 = np.array([m.skin_size[i] for i in ANCHOR_PART])
+        if not loose and static.hands_alike:
+            size0 = hc.alike_hands(size0)
         colour0 = np.array([m.skin_colour[i] for i in ANCHOR_PART])
         allowed = hc.hand_allowed(m, W0, o0, regions.centroid, *static.hand_gate) if static.hand_gate else None
         pick = sk.track_robust(regions, predicted, size0, colour0, **dict(static.anchor_gate), allowed=allowed)
@@ -725,7 +828,9 @@ class EllipsoidTracker(FoldStage):
         found = np.full((len(ANCHORS), 3), np.nan)  # hands seen far from the prediction: re-seed candidates
         lost = -np.ones(len(ANCHORS), dtype=np.int64)
         if static.hand_reseed and not loose:
-            lost = hc.lost_hands(m, W0, o0, regions.centroid, regions.size, regions.colour, pick, size0, colour0, *static.hand_reseed)
+            lost = hc.lost_hands(m, W0, o0, regions.centroid, regions.size, regions.colour, pick, size0, colour0, *static.hand_reseed,
+                                  dist_scale=static.lost_hand_scale, shading=static.lost_hand_shading,
+                                  shrink=static.lost_hand_shrink)
             found[lost >= 0] = regions.centroid[lost[lost >= 0]]
         # articulated fit on block-averaged hull points
         cpts, cw, inv = coarse_with_inverse(idx, pts, static.coarse)
@@ -762,14 +867,18 @@ class EllipsoidTracker(FoldStage):
         limb_anchors = anchors
         if loose and static.loose_hands and skm is not None:  # hands lost to a sunk forearm, searched within reach
             Wl, ol = m.frames(ang, root)
-            in_reach = lh.far_hands(m, Wl, ol, anchors, inputs["colour/surface"], inputs["colour/rgb"], grid, idx, skm)
+            search = lh.strict_then_loose if static.far_strict else lh.far_hands
+            in_reach = search(m, Wl, ol, anchors, inputs["colour/surface"], inputs["colour/rgb"], grid, idx, skm,
+                              max_cost=static.far_hands[1], prior=static.far_hands[0] if static.far_hands[0] > 0 else None,
+                              cross=static.far_cross, elbow_reach=static.far_elbow, cross_seen=static.far_cross_seen)
             if np.isfinite(in_reach).all(axis=1).any():
                 limb_anchors = np.where(np.isfinite(in_reach), in_reach, anchors)
         ang, root, info, reseeded = rs.reseed_limbs(m, cpts, cw, ang, root, info, limb_anchors, static.fit, **kw,
                                                     capped=static.limb_capped, veto=static.anchor_veto,
                                                     unexplained_ratio=static.limb_unexplained, sweep=static.limb_sweep, lost_ratio=static.limb_lost,
                                                     feet_seen=seen, loose_ratio=static.loose_ratio, found=found,
-                                                    outside_arms=static.loose_arm_outside, loose_bent=static.loose_bent, new_share=static.limb_new)
+                                                    outside_arms=static.loose_arm_outside, loose_bent=static.loose_bent, new_share=static.limb_new,
+                                                    found_keep=static.found_keep)
         for k in np.flatnonzero(lost >= 0):  # a found hand whose arm was re-seeded onto it is seen
             if reseeded[ANCHOR_PART[k]] and not np.all(np.isfinite(anchors[k])):
                 anchors[k], skin_size[k] = regions.centroid[lost[k]], regions.size[lost[k]]
