@@ -915,15 +915,14 @@ def test_feet_follow_the_hip_line_when_the_legs_crossed():
     assert np.linalg.norm(ini.feet_observed(pts, idx, m, W, o2, gate=np.inf, lateral=0.05)[8] - true[1]) < 0.01
 
 
-def test_lost_hands_are_found_within_the_arms_reach(phantom_take):
-    """A hand not found near its prediction (its forearm sunk into a sleeve) is found again
-    anywhere within its arm's reach by size and colour, for the limb re-seeds; seen hands are
-    left alone, and the face is not taken for a hand."""
+def _right_arm_turned_down(phantom_take):
+    """Frame 3 of the phantom take after 4 tracked frames, and the pose with the right arm turned
+    70 deg down (its predicted hand far from the seen one): ``(grid, model, skin model, frame,
+    occupied voxels, seen anchors, W, o)``."""
     from dancestream.model.body import BodyModel
     from dancestream.stages import labelling as lb
-    from dancestream.stages import lost_hands as lh
     from dancestream.stages.fitting import apply_update
-    from dancestream.stages.skin import NEAR_PRIOR, SkinModel
+    from dancestream.stages.skin import SkinModel
 
     g, mot, frames, _ = phantom_take
     st = EllipsoidTracker(skin_model=True)
@@ -932,14 +931,25 @@ def test_lost_hands_are_found_within_the_arms_reach(phantom_take):
     last, fr = outs[-1], frames[3]
     idx = lb.occupied_voxels(fr["hull/occupancy"])
     seen = last["pose/skin_position"]
-    assert np.isfinite(seen).all()
     ang, root = last["pose/joint_angle"], last["pose/joint_position"][0]
-    # the right arm turned 70 degrees down about the body's forward axis: its hand is far from the pose's wrist
     W, o = m.frames(ang, root)
     delta = np.zeros((11, 3))
     delta[2] = W[1][:, 2] * np.deg2rad(70.0)
     a2, r2 = apply_update(ang, root, W, np.zeros(3), delta)
     W2, o2 = m.frames(a2, r2)
+    return g, m, skm, fr, idx, seen, W2, o2
+
+
+def test_lost_hands_are_found_within_the_arms_reach(phantom_take):
+    """A hand not found near its prediction (its forearm sunk into a sleeve) is found again
+    anywhere within its arm's reach by size and colour, for the limb re-seeds; seen hands are
+    left alone, and the face is not taken for a hand."""
+    from dancestream.stages import lost_hands as lh
+    from dancestream.stages.skin import NEAR_PRIOR
+
+    # the right arm turned 70 degrees down about the body's forward axis: its hand is far from the pose's wrist
+    g, m, skm, fr, idx, seen, W2, o2 = _right_arm_turned_down(phantom_take)
+    assert np.isfinite(seen).all()
     wrist2 = o2[3] + W2[3][:, 0] * m.bone_length[3]
     assert np.linalg.norm(wrist2 - seen[1]) > 0.25
     lost = seen.copy()
@@ -963,25 +973,10 @@ def test_a_lost_hand_does_not_take_the_other_arms_hand(phantom_take):
     the far-hands search does not take a region better explained by the other arm (nearer its
     predicted hand, or its anchor) for the lost one, and two lost hands share the regions out
     jointly; without it the first lost hand took the other's."""
-    from dancestream.model.body import BodyModel
-    from dancestream.stages import labelling as lb
     from dancestream.stages import lost_hands as lh
-    from dancestream.stages.fitting import apply_update
-    from dancestream.stages.skin import NEAR_PRIOR, SkinModel
+    from dancestream.stages.skin import NEAR_PRIOR
 
-    g, mot, frames, _ = phantom_take
-    st = EllipsoidTracker(skin_model=True)
-    _, model, outs = drive(st, _context(g, mot[0], N_FRAMES), frames[:4])
-    m, skm = BodyModel.from_store(model), SkinModel.from_array(model["model/skin_model"])
-    last, fr = outs[-1], frames[3]
-    idx = lb.occupied_voxels(fr["hull/occupancy"])
-    seen = last["pose/skin_position"]
-    ang, root = last["pose/joint_angle"], last["pose/joint_position"][0]
-    W, o = m.frames(ang, root)
-    delta = np.zeros((11, 3))
-    delta[2] = W[1][:, 2] * np.deg2rad(70.0)  # the right arm turned down: its hand far from the pose's
-    a2, r2 = apply_update(ang, root, W, np.zeros(3), delta)
-    W2, o2 = m.frames(a2, r2)
+    g, m, skm, fr, idx, seen, W2, o2 = _right_arm_turned_down(phantom_take)
     # ... and predicted across the body (the arms crossing): the left hand lies within its reach
     o2[2:4] += (seen[2] - o2[2]) * [0.0, 0.6, 0.0]
     assert np.linalg.norm(seen[2] - o2[2]) < m.bone_length[2] + m.bone_length[3]
@@ -1018,25 +1013,10 @@ def test_strict_far_hands_first_keep_a_hand_the_guarded_search_rejects(phantom_t
     hand: the guarded (cross) search rejects the true right hand as nearer the left one (k58
     f30); searched strictly first (unguarded) and loosely only for what that leaves lost, it is
     taken, and a hand the strict search misses is still found by the loose one."""
-    from dancestream.model.body import BodyModel
-    from dancestream.stages import labelling as lb
     from dancestream.stages import lost_hands as lh
-    from dancestream.stages.fitting import apply_update
-    from dancestream.stages.skin import NEAR_PRIOR, SkinModel
+    from dancestream.stages.skin import NEAR_PRIOR
 
-    g, mot, frames, _ = phantom_take
-    st = EllipsoidTracker(skin_model=True)
-    _, model, outs = drive(st, _context(g, mot[0], N_FRAMES), frames[:4])
-    m, skm = BodyModel.from_store(model), SkinModel.from_array(model["model/skin_model"])
-    last, fr = outs[-1], frames[3]
-    idx = lb.occupied_voxels(fr["hull/occupancy"])
-    seen = last["pose/skin_position"]
-    ang, root = last["pose/joint_angle"], last["pose/joint_position"][0]
-    W, o = m.frames(ang, root)
-    delta = np.zeros((11, 3))
-    delta[2] = W[1][:, 2] * np.deg2rad(70.0)  # the right arm turned down: its predicted hand far off
-    a2, r2 = apply_update(ang, root, W, np.zeros(3), delta)
-    W2, o2 = m.frames(a2, r2)
+    g, m, skm, fr, idx, seen, W2, o2 = _right_arm_turned_down(phantom_take)
     pred = o2[3] + W2[3] @ m.skin_offset[3]
     # the left hand seen 0.15 m from the right one (held together; outside the 0.12 m gap)
     toward = (pred - seen[1]) / np.linalg.norm(pred - seen[1])
