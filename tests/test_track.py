@@ -800,20 +800,6 @@ def test_hands_are_alike_in_size():
     assert abs(np.log(300.0 / hc.alike_hands(size0)[2])) <= np.log(ratio)
 
 
-def test_lost_hands_colour_allows_shading():
-    """A hand in its shade (the frame-0 colour scaled by 0.75) is within the colour distance
-    after the brightness gain, not before; another hue at the same brightness is not."""
-    from dancestream.stages import hand_check as hc
-
-    ref = np.array([183.0, 161.0, 141.0])
-    cols = np.array([0.75 * ref, 0.75 * ref[[2, 1, 0]], ref])
-    plain = hc.shaded_distance(cols, ref)
-    shaded = hc.shaded_distance(cols, ref, 1.5)
-    assert plain[0] > 35.0 and shaded[0] < 1.0
-    assert shaded[1] > 35.0 and shaded[2] == 0.0
-    assert hc.shaded_distance(0.5 * ref[None], ref, 1.5)[0] > 35.0  # darker than the gain allows
-
-
 def test_bare_feet_below_a_robe_outweigh_its_cloth(tracked3, coarse3):
     """Cloth hanging in front of the shins (a robe pulled forward by a lifted knee) drags the
     feet off the floor blobs; with the points below the frame-0 feet slab weighted up

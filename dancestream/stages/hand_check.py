@@ -113,23 +113,10 @@ def hand_allowed(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.n
     return out
 
 
-def shaded_distance(colours: np.ndarray, ref: np.ndarray, shading: float = 1.0) -> np.ndarray:
-    """RGB distance ``(R,)`` of colours ``(R, 3)`` from ``ref`` ``(3,)`` after each colour is
-    scaled by the brightness gain (within ``[1 / shading, shading]``) that brings its channel sum
-    to ``ref``'s: shading scales a surface's RGB, its chromaticity stays (``shading`` 1: the
-    plain distance)."""
-    c = np.asarray(colours, dtype=np.float64).reshape(-1, 3)
-    ref = np.asarray(ref, dtype=np.float64)
-    if shading > 1.0:
-        gain = np.clip(ref.sum() / np.maximum(c.sum(axis=1), 1e-9), 1.0 / shading, shading)
-        c = c * gain[:, None]
-    return np.linalg.norm(c - ref, axis=1)
-
-
 def lost_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.ndarray, sizes: np.ndarray, colours: np.ndarray,
                pick: np.ndarray, size0: np.ndarray, colour0: np.ndarray, size_ratio: float = 2.0, colour_dist: float = 30.0,
                neck: float = GATE[0], reach: float = GATE[2], dist_scale: float = 0.0,
-               shading: float = 1.0, shrink: float = 0.0) -> np.ndarray:
+               shrink: float = 0.0) -> np.ndarray:
     """Hands seen away from where the predicted pose ``(W, o)`` puts them: for each hand row
     that took no region (``pick`` < 0), the unused skin region (centroids ``(R, 3)``, sizes
     ``(R,)``, mean colours ``(R, 3)``) of a hand's size (within a factor ``size_ratio`` of the
@@ -142,10 +129,7 @@ def lost_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.nda
     other) see two regions of the same colour, and size and colour alone gave each hand the
     other's (p41 f159-161: each region 14-19 cm from its own hand's prediction, 32-39 cm from
     the other's; the arms re-seeded across the chest and were rejected, lying outside the hull).
-    With ``shading`` > 1 a region's colour is compared after a brightness gain within
-    ``[1 / shading, shading]`` (:func:`shaded_distance`): a hand held against the body is in
-    its shade (p41 f158: RGB (140, 114, 104) against the frame-0 (183, 161, 141), 74 apart, 10
-    after the gain). With ``shrink`` > ``size_ratio`` a region may be up to ``shrink`` times
+    With ``shrink`` > ``size_ratio`` a region may be up to ``shrink`` times
     smaller than ``size0`` (a hand pressed on the body shows fewer surface voxels: p61's folded
     right hand 40-95 voxels, 318 at frame 0), still at most ``size_ratio`` times larger.
 
@@ -169,7 +153,7 @@ def lost_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.nda
             continue
         lr = np.log(np.asarray(sizes, dtype=np.float64) / size0[k])
         ls = np.abs(lr) / np.where(lr < 0, np.log(max(shrink, size_ratio)), np.log(size_ratio))  # 1 at the bound
-        dc = shaded_distance(colours, colour0[k], shading)
+        dc = np.linalg.norm(np.asarray(colours, dtype=np.float64) - colour0[k], axis=1)
         good = ok[k] & (ls <= 1.0) & (dc <= colour_dist)
         good[list(used)] = False
         cost[k, good] = ls[good] ** 2 + (dc[good] / colour_dist) ** 2

@@ -82,9 +82,6 @@ HAND_RESEED = (3.0, 35.0)
 #: Plain clothes: distance scale (m) of a lost hand's region from its predicted hand
 #: (hand_check.lost_hands' dist_scale; 0: size and colour only).
 LOST_HAND_SCALE = 0.2
-#: Plain clothes: brightness gain (at most) a lost hand's region colour is compared after
-#: (hand_check.lost_hands' shading; 1: plain RGB distance).
-LOST_HAND_SHADING = 1.0
 #: Plain clothes: share of its current weight an arm re-seeded onto a found hand must explain
 #: (reseed.reseed_limbs' found_keep).
 FOUND_KEEP = 0.9
@@ -168,7 +165,6 @@ class TrackerStatic:
     loose_bent: bool = True  # loose clothes: an arm re-seeded toward its hand starts bent toward it, its elbow nearest the current one (reseed_limbs' loose_bent)
     face_split: float = 0.1  # with face_reseed: no re-seed when the face tracked near the prediction lies this far (m) from the face at the hull's top (two faces seen; 0: off)
     hand_reseed: tuple = HAND_RESEED  # plain clothes: (size ratio, colour distance) of hand_check.lost_hands, hands seen far from the prediction re-seed their arm; (): off
-    lost_hand_shading: float = LOST_HAND_SHADING  # plain clothes: lost hands' colours compared after a brightness gain within [1/x, x] (hand_check.lost_hands' shading; 1: off)
     lost_hand_shrink: float = LOST_HAND_SHRINK  # plain clothes: lost hands' regions may be this many times smaller than the frame-0 hand (hand_check.lost_hands' shrink; below hand_reseed's size ratio: symmetric)
     hands_alike: bool = True  # plain clothes: a hand's frame-0 skin size under a third of the other's raised to the other's (hand_check.alike_hands)
     found_keep: float = FOUND_KEEP  # plain clothes: an arm re-seeded onto a found hand is kept explaining at least this share of its current weight (reseed_limbs' found_keep)
@@ -382,16 +378,16 @@ class EllipsoidTracker(FoldStage):
         raised to the other's (:func:`~dancestream.stages.hand_check.alike_hands`; default True), for the hand
         search and the lost hands: with 6 cameras p59's left hand showed 31 voxels at frame 0
         (the right 181), and then the whole left hand (270-410 voxels) was no hand by its size.
-    lost_hand_shading, found_keep : float
-        Plain clothes (not loose): lost hands' colours compared after a brightness gain within
-        ``[1 / x, x]`` (:func:`~dancestream.stages.hand_check.shaded_distance`; default 1: off;
-        1.5 took shaded cloth for a hand, p61 f68-72), and the share of its current weight an
-        arm re-seeded onto a found hand must explain (default 0.9, as before).
+    found_keep : float
+        Plain clothes (not loose): the share of its current weight an arm re-seeded onto a found
+        hand must explain (default 0.9, as before).
         300-frame plain tuning takes, failure frames (longest) main 3c91f0d -> with
         ``lost_hand_scale``, ``lost_hand_shrink`` and ``hands_alike``: p41 6 (5) -> 4 (4), p47 9 (6)
         -> 3 (3), p57 26 (11) -> 25 (11), p59 11 (5) -> 10 (6), p61 13 (4) -> 0; MPJPE 1.86 ->
-        1.78, 1.79 -> 1.79, 2.55 -> 2.56, 2.64 -> 2.49, 2.06 -> 2.02 cm. With ``lost_hand_shading``
-        1.5 too (and ``hands_alike`` off): p41 3 (3), p47 1 (1) but MPJPE 2.07, p59 16 (4), p61 5 (5).
+        1.78, 1.79 -> 1.79, 2.55 -> 2.56, 2.64 -> 2.49, 2.06 -> 2.02 cm. Tried and dropped: lost
+        hands' colours compared after a brightness gain within [1/1.5, 1.5] (a hand in its shade),
+        without ``hands_alike``: p41 3 (3), p47 1 (1) but MPJPE 2.07, p59 16 (4), p61 5 (5); it
+        took shaded cloth for a hand (p61 f68-72).
     plain_fit : dict
         :class:`~dancestream.stages.fitting.FitParams` overrides in plain clothes (not loose);
         default ``{"torso_guard": 1.0}``: hull points deep in the Body/Waist core are not the
@@ -648,7 +644,6 @@ class EllipsoidTracker(FoldStage):
             found_keep=float(g("found_keep", FOUND_KEEP)),
             hands_alike=bool(g("hands_alike", True)),
             lost_hand_shrink=float(g("lost_hand_shrink", LOST_HAND_SHRINK)),
-            lost_hand_shading=float(g("lost_hand_shading", LOST_HAND_SHADING)),
             loose_label_core=float(g("loose_label_core", 1.0)), feet_lateral=float(g("feet_lateral", 0.05)),
             loose_hands=bool(g("loose_hands", True)), knee_fold=float(g("knee_fold", 0.02)),
             held_yaw=tuple(float(v) for v in g("held_yaw", HELD_YAW)),
@@ -829,8 +824,7 @@ class EllipsoidTracker(FoldStage):
         lost = -np.ones(len(ANCHORS), dtype=np.int64)
         if static.hand_reseed and not loose:
             lost = hc.lost_hands(m, W0, o0, regions.centroid, regions.size, regions.colour, pick, size0, colour0, *static.hand_reseed,
-                                  dist_scale=static.lost_hand_scale, shading=static.lost_hand_shading,
-                                  shrink=static.lost_hand_shrink)
+                                  dist_scale=static.lost_hand_scale, shrink=static.lost_hand_shrink)
             found[lost >= 0] = regions.centroid[lost[lost >= 0]]
         # articulated fit on block-averaged hull points
         cpts, cw, inv = coarse_with_inverse(idx, pts, static.coarse)
