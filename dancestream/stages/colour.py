@@ -288,6 +288,13 @@ def candidates(images: np.ndarray, masks: np.ndarray, occ: np.ndarray, box: list
     return Candidates(ijk, flat, vox, cols, cams_of, use)
 
 
+def _gain_samples(cand: Candidates, sel: np.ndarray, exposure: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Voxels, colours and cameras of the candidates ``sel`` for :func:`view_gains`, each colour
+    divided by its camera's ``exposure`` (:func:`frame_exposure`)."""
+    c = np.take(cand.cams, sel)
+    return np.take(cand.vox, sel), np.take(cand.cols, sel, axis=0) / np.take(exposure, c)[:, None], c
+
+
 def take_gains(frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], static: ColourStatic) -> np.ndarray:
     """The cameras' exposure gains ``(C,)`` from the voxels they share over several frames.
 
@@ -315,10 +322,9 @@ def take_gains(frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], stat
         if box is None:
             continue
         cand = candidates(images, masks, occ, box, static)
-        c = np.take(cand.cams, cand.use)
-        exposure = frame_exposure(images, masks, static.background_luma)
-        vox.append(np.take(cand.vox, cand.use) + n)
-        cols.append(np.take(cand.cols, cand.use, axis=0) / np.take(exposure, c)[:, None])
+        v, x, c = _gain_samples(cand, cand.use, frame_exposure(images, masks, static.background_luma))
+        vox.append(v + n)
+        cols.append(x)
         cams.append(c)
         n += cand.n
     if not vox:
@@ -365,9 +371,8 @@ def colour_surface(images: np.ndarray, masks: np.ndarray, occupancy: np.ndarray,
         exposure = frame_exposure(images, masks, static.background_luma)
         gains = static.gains
         if gains is None:  # this frame's own (every 3rd voxel, taken before the copies)
-            some = np.compress(vox_u % 3 == 0, use)
-            c = np.take(cams_of, some)
-            gains = view_gains(np.take(vox, some), np.take(cols, some, axis=0) / np.take(exposure, c)[:, None], c, len(exposure), N)
+            v, x, c = _gain_samples(cand, np.compress(vox_u % 3 == 0, use), exposure)
+            gains = view_gains(v, x, c, len(exposure), N)
         cols *= np.take(np.asarray(gains, np.float32) / exposure, cams_of)[:, None]
     n = np.bincount(vox_u, minlength=N)
     ninv = (1.0 / np.maximum(n, 1)).astype(np.float32)
