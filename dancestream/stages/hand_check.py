@@ -84,6 +84,11 @@ def alike_hands(size0: np.ndarray, ratio: float = 3.0) -> np.ndarray:
     return out
 
 
+def anchor_positions(model: BodyModel, W: np.ndarray, o: np.ndarray) -> np.ndarray:
+    """Model positions ``(3, 3)`` of the skin anchors for frames ``(W, o)`` (NaN when unknown)."""
+    return np.array([o[i] + W[i] @ model.skin_offset[i] for i in ANCHOR_PART])
+
+
 def hands_seen(anchors: np.ndarray) -> bool:
     """Whether any hand row of ``anchors`` ``(A, 3)`` is a seen (finite) position."""
     return bool(np.isfinite(anchors[list(HAND_ROWS)]).all(axis=1).any())
@@ -146,7 +151,7 @@ def lost_hands(model: BodyModel, W: np.ndarray, o: np.ndarray, centroids: np.nda
         return out
     used = set(int(r) for r in np.asarray(pick) if r >= 0)
     ok = hand_allowed(model, W, o, c, neck=neck, elbow=0.0, reach=reach)
-    predicted = np.array([o[i] + W[i] @ model.skin_offset[i] for i in ANCHOR_PART])
+    predicted = anchor_positions(model, W, o)
     cost = np.full((len(ANCHOR_PART), len(c)), np.inf)
     for k in HAND_ROWS:
         if pick[k] >= 0 or not (size0[k] > 0):

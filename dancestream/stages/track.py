@@ -41,6 +41,7 @@ from dancestream.model.skeleton import JOINTS, PARTS, label_attrs
 from dancestream.stages import bare_ends as be
 from dancestream.stages import fitting as ft
 from dancestream.stages import hand_check as hc
+from dancestream.stages.hand_check import anchor_positions
 from dancestream.stages import head_first as hf
 from dancestream.stages import hull_terms as ht
 from dancestream.stages import reseed as rs
@@ -242,11 +243,6 @@ def fit_scores(model: BodyModel, W: np.ndarray, o: np.ndarray, pts: np.ndarray, 
         if len(sel):
             out[i] = shp.inside_ellipsoid(sel, g_w[i], R_w[i], model.shape_variance[i]).mean()
     return out
-
-
-def anchor_positions(model: BodyModel, W: np.ndarray, o: np.ndarray) -> np.ndarray:
-    """Model positions ``(3, 3)`` of the skin anchors for frames ``(W, o)`` (NaN when unknown)."""
-    return np.array([o[i] + W[i] @ model.skin_offset[i] for i in ANCHOR_PART])
 
 
 def skin_agreement(model: BodyModel, W: np.ndarray, o: np.ndarray, regions: sk.SkinRegions, radius: float = 0.08) -> float:
